@@ -1,0 +1,228 @@
+"""One agent as its own asyncio process with its own Zenoh session.
+
+Protocol (README "Runtime protocol"): declare subscriptions to the in-neighbours' stage keys,
+then the `alive` token; wait until in- and out-neighbours (and the observer, when recording)
+are alive; then, per RK4 stage, publish the own stage value tagged (step, stage) and wait for
+the same tag from every in-neighbour. After the last sample, declare `done` and stay until
+every out-neighbour is done and the observer has recorded this agent, serving history
+queries for telemetry the observer missed. Events go to stdout as JSON lines.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import resource
+import signal
+import sys
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from agentd import wire
+from agentd.closed_loop import NonFiniteState, build_integrator
+from agentd.mailbox import Mailbox, NeighbourLost
+from agentd.presence import Presence, post
+from agentd.samples import SampleLog
+from agentd.topology import Topology
+from agentd.zconfig import NetworkOptions, open_session
+
+EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    run_id: str
+    record: bool                 # an observer takes part: wait for it at start and end
+    start_timeout: float = 30.0
+    stall_timeout: float = 30.0  # longest wait for one stage value once running
+    end_timeout: float = 30.0
+    progress_interval: float = 0.5
+
+
+def emit(event: str, **fields: object) -> None:
+    print(json.dumps({"event": event, **fields}), flush=True)
+
+
+class Agent:
+    def __init__(self, topo: Topology, agent_id: str, opts: AgentOptions,
+                 net: NetworkOptions) -> None:
+        self.topo, self.id, self.opts, self.net = topo, agent_id, opts, net
+        spec = topo.agent(agent_id)
+        self.in_nbrs = topo.graph.in_neighbours(agent_id)
+        self.out_nbrs = topo.graph.out_neighbours(agent_id)
+        self.integrator = build_integrator(spec, [w for _, w in self.in_nbrs], topo.settings.dt)
+        self.log = SampleLog(topo.settings.order, spec.controller.n_params)
+        self.mailbox = Mailbox([j for j, _ in self.in_nbrs],
+                               max_lead_steps=len(topo.agents) + 1)
+        self.history: list[bytes] = []   # every telemetry batch sent, for replay
+        self._declared: list = []
+
+    # -- Zenoh plumbing ------------------------------------------------------------------
+    def _open(self, loop: asyncio.AbstractEventLoop) -> None:
+        run, me = self.opts.run_id, self.id
+        self.session = open_session(self.net)
+        for j, _ in self.in_nbrs:
+            self._declared.append(self.session.declare_subscriber(
+                wire.stage_key(run, j),
+                lambda sample, j=j: post(loop, self.mailbox.deliver, j,
+                                         sample.payload.to_bytes())))
+        self.stage_pub = self.session.declare_publisher(
+            wire.stage_key(run, me), express=True,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        # Telemetry never blocks the agent: a full queue drops, the observer asks again.
+        self.telemetry_pub = self.session.declare_publisher(
+            wire.telemetry_key(run, me), congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE)
+        self.history_q = self.session.declare_queryable(wire.history_key(run, me))
+        self._declared += [self.stage_pub, self.telemetry_pub, self.history_q]
+        keys = [wire.alive_key(run, j) for j, _ in self.in_nbrs]
+        keys += [wire.alive_key(run, j) for j in self.out_nbrs]
+        keys += [wire.done_key(run, j) for j in self.out_nbrs]
+        if self.opts.record:
+            keys += [wire.observer_alive_key(run), wire.recorded_key(run, me)]
+        in_alive = {wire.alive_key(run, j): j for j, _ in self.in_nbrs}
+
+        def on_change(key: str, alive: bool) -> None:
+            if not alive and key in in_alive and self.running:
+                self.mailbox.fail(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
+
+        self.running = False
+        self.presence = Presence(self.session, loop, keys, on_change)
+        self._tokens = [self.session.liveliness().declare_token(wire.alive_key(run, me))]
+
+    def _close(self) -> None:
+        self.presence.close()
+        for entity in reversed(self._declared):
+            entity.undeclare()
+        for token in self._tokens:
+            token.undeclare()
+        self.session.close()
+
+    def _serve_history(self) -> None:
+        while (query := self.history_q.try_recv()) is not None:
+            wanted = query.parameters.get("batch") or ""
+            for part in wanted.split(","):
+                if part.isdigit() and int(part) < len(self.history):
+                    query.reply(query.key_expr, self.history[int(part)])
+            query.drop()
+
+    # -- phases --------------------------------------------------------------------------
+    def _required_at_start(self) -> dict[str, str]:
+        run = self.opts.run_id
+        need = {wire.alive_key(run, j): f"agent {j}" for j, _ in self.in_nbrs}
+        need.update({wire.alive_key(run, j): f"agent {j}" for j in self.out_nbrs})
+        if self.opts.record:
+            need[wire.observer_alive_key(run)] = "observer"
+        return need
+
+    async def _start_barrier(self) -> None:
+        need = self._required_at_start()
+        ok = await self.presence.wait_until(lambda: need.keys() <= self.presence.present,
+                                            self.opts.start_timeout)
+        if not ok:
+            missing = sorted(v for k, v in need.items() if k not in self.presence.present)
+            raise StartTimeout(f"agent {self.id}: after {self.opts.start_timeout:g} s still "
+                               f"missing: {', '.join(missing)} (run {self.opts.run_id}, "
+                               f"connect {list(self.net.connect) or 'from config'})")
+
+    def _flush_telemetry(self, final: bool) -> None:
+        if not len(self.log):
+            return
+        n = len(self.history) * self.topo.settings.telemetry_batch
+        batch = wire.TelemetryBatch(self.id, n, len(self.log), self.log.n_params, final,
+                                    self.mailbox.dropped, self.log.columns, self.log.theta_hat)
+        payload = wire.encode_telemetry(batch)
+        self.history.append(payload)
+        self.telemetry_pub.put(payload)
+        self.log.clear()
+
+    async def _integrate(self) -> None:
+        s = self.topo.settings
+        integ, mailbox, me = self.integrator, self.mailbox, self.id
+        put, encode = self.stage_pub.put, wire.encode_stage
+        loop = asyncio.get_running_loop()
+        next_progress = loop.time() + self.opts.progress_interval
+        self.running = True
+        for n in range(s.n_steps + 1):
+            last = n == s.n_steps
+            for stage in range(1 if last else 4):
+                x, v = integ.stage_output()
+                put(encode(me, n, stage, x, v))
+                nx, nv = await mailbox.collect(n, stage, self.opts.stall_timeout)
+                y_n = integ.y
+                signals = integ.advance(nx, nv, integrate=not last)
+                if stage == 0:
+                    self.log.append(n * s.dt, y_n, signals)
+            if len(self.log) == s.telemetry_batch or last:
+                self._flush_telemetry(final=last)
+            if loop.time() >= next_progress:
+                emit("progress", id=me, step=n, steps=s.n_steps)
+                next_progress = loop.time() + self.opts.progress_interval
+        self.running = False
+
+    async def _finish(self) -> bool:
+        run = self.opts.run_id
+        self._tokens.append(self.session.liveliness().declare_token(wire.done_key(run, self.id)))
+        p = self.presence
+
+        def released() -> bool:
+            for j in self.out_nbrs:
+                if wire.done_key(run, j) not in p.present and wire.alive_key(run, j) in p.present:
+                    return False
+            if self.opts.record:
+                obs = wire.observer_alive_key(run) in p.present
+                if obs and wire.recorded_key(run, self.id) not in p.present:
+                    return False
+            return True
+
+        return await p.wait_until(released, self.opts.end_timeout, poll=self._serve_history)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        t0, cpu0 = time.perf_counter(), time.process_time()
+        self._open(loop)
+        try:
+            await self._start_barrier()
+            t_start = time.perf_counter()
+            emit("started", id=self.id, barrier_s=t_start - t0)
+            await self._integrate()
+            t_run = time.perf_counter() - t_start
+            released = await self._finish()
+            if not released:
+                print(f"agent {self.id}: end not confirmed within {self.opts.end_timeout:g} s "
+                      "(out-neighbours not done or observer did not confirm)", file=sys.stderr)
+            emit("result", id=self.id, state=self.integrator.y, steps=self.integrator.step,
+                 dropped=self.mailbox.dropped, drop_reasons=self.mailbox.drop_reasons,
+                 run_s=t_run, cpu_s=time.process_time() - cpu0,
+                 rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+            return EXIT_OK if released else EXIT_END_TIMEOUT
+        except StartTimeout as exc:
+            print(str(exc), file=sys.stderr)
+            return EXIT_START_TIMEOUT
+        except (NeighbourLost, NonFiniteState) as exc:
+            print(f"agent {self.id}: run failed: {exc}", file=sys.stderr)
+            return EXIT_RUN_FAILED
+        finally:
+            self._close()
+
+
+class StartTimeout(RuntimeError):
+    pass
+
+
+def main(topo: Topology, agent_id: str, opts: AgentOptions, net: NetworkOptions) -> int:
+    async def runner() -> int:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        try:
+            return await Agent(topo, agent_id, opts, net).run()
+        except asyncio.CancelledError:
+            print(f"agent {agent_id}: stopped by signal", file=sys.stderr)
+            return 130
+
+    return asyncio.run(runner())

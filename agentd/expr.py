@@ -1,0 +1,133 @@
+"""Whitelist evaluator for regressor expressions phi_i(x) / phi_i(x, v).
+
+A topology file never executes code: an expression is parsed with `ast`, every node is checked
+against a whitelist, and the tree is turned into plain Python closures. Allowed: numbers,
+the variables given (x, and v for second-order agents), the constants pi and e, the operators
++ - * / ** and unary +/-, and the functions in FUNCTIONS. Everything else is refused.
+
+Evaluation never raises: a domain error (log(-1), overflow) gives nan, which the runners
+detect as a non-finite state and report.
+"""
+
+from __future__ import annotations
+
+import ast
+import math
+from collections.abc import Callable, Sequence
+
+MAX_LENGTH = 1000
+
+
+def _safe(fn: Callable[..., float]) -> Callable[..., float]:
+    def wrapped(*args: float) -> float:
+        try:
+            return float(fn(*args))
+        except (ValueError, OverflowError, ZeroDivisionError):
+            return math.nan
+
+    return wrapped
+
+
+def _sign(a: float) -> float:
+    return math.copysign(1.0, a) if a != 0 else 0.0
+
+
+FUNCTIONS: dict[str, tuple[int, Callable[..., float]]] = {
+    name: (arity, _safe(fn))
+    for name, arity, fn in [
+        ("sin", 1, math.sin), ("cos", 1, math.cos), ("tan", 1, math.tan),
+        ("asin", 1, math.asin), ("acos", 1, math.acos), ("atan", 1, math.atan),
+        ("atan2", 2, math.atan2),
+        ("sinh", 1, math.sinh), ("cosh", 1, math.cosh), ("tanh", 1, math.tanh),
+        ("exp", 1, math.exp), ("log", 1, math.log), ("log10", 1, math.log10),
+        ("sqrt", 1, math.sqrt), ("abs", 1, abs), ("sign", 1, _sign),
+    ]
+}
+CONSTANTS = {"pi": math.pi, "e": math.e}
+
+Evaluator = Callable[[Sequence[float]], float]
+
+
+class ExpressionError(ValueError):
+    """An expression that is not in the whitelist; the message says why."""
+
+
+def _pow(a: float, b: float) -> float:
+    return math.pow(a, b)
+
+
+_BINARY: dict[type, Callable[[float, float], float]] = {
+    ast.Add: lambda a, b: a + b,
+    ast.Sub: lambda a, b: a - b,
+    ast.Mult: lambda a, b: a * b,
+    ast.Div: _safe(lambda a, b: a / b),
+    ast.Pow: _safe(_pow),
+}
+
+
+def compile_expression(text: str, variables: Sequence[str]) -> Evaluator:
+    """Compile `text` into f(values) where values[k] is the value of variables[k]."""
+    if not isinstance(text, str):
+        raise ExpressionError(f"expected a string, got {type(text).__name__}")
+    if len(text) > MAX_LENGTH:
+        raise ExpressionError(f"longer than {MAX_LENGTH} characters")
+    try:
+        tree = ast.parse(text.strip(), mode="eval")
+    except SyntaxError as exc:
+        raise ExpressionError(f"syntax error: {exc.msg}") from None
+    except (RecursionError, MemoryError, ValueError):
+        raise ExpressionError("expression too deeply nested") from None
+    slots = {name: k for k, name in enumerate(variables)}
+    try:
+        return _build(tree.body, slots)
+    except RecursionError:
+        raise ExpressionError("expression too deeply nested") from None
+
+
+def _build(node: ast.AST, slots: dict[str, int]) -> Evaluator:
+    if isinstance(node, ast.Constant):
+        value = node.value
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise ExpressionError(f"only numbers are allowed as constants, not {value!r}")
+        number = float(value)
+        return lambda vals: number
+    if isinstance(node, ast.Name):
+        if node.id in slots:
+            k = slots[node.id]
+            return lambda vals: vals[k]
+        if node.id in CONSTANTS:
+            number = CONSTANTS[node.id]
+            return lambda vals: number
+        allowed = ", ".join([*slots, *CONSTANTS])
+        raise ExpressionError(f"unknown name {node.id!r} (allowed: {allowed})")
+    if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
+        inner = _build(node.operand, slots)
+        if isinstance(node.op, ast.USub):
+            return lambda vals: -inner(vals)
+        return inner
+    if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
+        op = _BINARY[type(node.op)]
+        left, right = _build(node.left, slots), _build(node.right, slots)
+        return lambda vals: op(left(vals), right(vals))
+    if isinstance(node, ast.Call):
+        if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
+            name = node.func.id if isinstance(node.func, ast.Name) else ast.unparse(node.func)
+            raise ExpressionError(
+                f"call of {name!r} is not allowed (allowed: {', '.join(FUNCTIONS)})")
+        if node.keywords:
+            raise ExpressionError(f"{node.func.id}() takes no keyword arguments")
+        arity, fn = FUNCTIONS[node.func.id]
+        if len(node.args) != arity:
+            raise ExpressionError(f"{node.func.id}() takes {arity} argument(s)")
+        args = [_build(a, slots) for a in node.args]
+        if arity == 1:
+            (a0,) = args
+            return lambda vals: fn(a0(vals))
+        return lambda vals: fn(*[a(vals) for a in args])
+    raise ExpressionError(f"{type(node).__name__} is not allowed: {ast.unparse(node)!r}")
+
+
+def compile_vector(texts: Sequence[str], variables: Sequence[str]) -> Callable[..., list[float]]:
+    """phi(values) -> [phi_1, ..., phi_l] from one expression per component."""
+    parts = [compile_expression(t, variables) for t in texts]
+    return lambda vals: [p(vals) for p in parts]

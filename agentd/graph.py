@@ -1,0 +1,114 @@
+"""Weighted directed graph in the paper's convention (section 2.1).
+
+a_ij > 0 when agent i listens to agent j (edge (j, i) in the paper), d_i = sum_j a_ij is the
+in-degree, L = D - A. Pure functions, no I/O.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Edge:
+    """Agent `listener` uses agent `source`'s state with weight a_{listener,source} > 0."""
+
+    listener: str
+    source: str
+    weight: float
+
+
+@dataclass(frozen=True)
+class Graph:
+    ids: tuple[str, ...]
+    edges: tuple[Edge, ...]
+
+    @property
+    def index(self) -> dict[str, int]:
+        return {agent_id: k for k, agent_id in enumerate(self.ids)}
+
+    def in_neighbours(self, agent_id: str) -> tuple[tuple[str, float], ...]:
+        """(j, a_ij) for every j that agent i listens to, in the order of `ids` (fixes the
+        summation order of xi_i so every runner adds the same floats in the same order)."""
+        order = self.index
+        found = [(e.source, e.weight) for e in self.edges if e.listener == agent_id]
+        return tuple(sorted(found, key=lambda jw: order[jw[0]]))
+
+    def out_neighbours(self, agent_id: str) -> tuple[str, ...]:
+        """Agents that listen to `agent_id`."""
+        order = self.index
+        return tuple(sorted({e.listener for e in self.edges if e.source == agent_id},
+                            key=order.__getitem__))
+
+
+def adjacency(graph: Graph) -> np.ndarray:
+    index = graph.index
+    a = np.zeros((len(graph.ids), len(graph.ids)))
+    for e in graph.edges:
+        a[index[e.listener], index[e.source]] += e.weight
+    return a
+
+
+def laplacian(graph: Graph) -> np.ndarray:
+    """L = D - A with D the in-degree matrix."""
+    a = adjacency(graph)
+    return np.diag(a.sum(axis=1)) - a
+
+
+def _reachable(start: int, succ: Sequence[Sequence[int]]) -> set[int]:
+    seen, stack = {start}, [start]
+    while stack:
+        for nxt in succ[stack.pop()]:
+            if nxt not in seen:
+                seen.add(nxt)
+                stack.append(nxt)
+    return seen
+
+
+def unreachable_pairs(graph: Graph) -> list[tuple[str, str]]:
+    """Pairs (from, to) with no directed path of information flow from `from` to `to`; empty
+    exactly when the graph is strongly connected (Assumption 2)."""
+    n, index = len(graph.ids), graph.index
+    forward: list[list[int]] = [[] for _ in range(n)]   # information flows source -> listener
+    backward: list[list[int]] = [[] for _ in range(n)]
+    for e in graph.edges:
+        forward[index[e.source]].append(index[e.listener])
+        backward[index[e.listener]].append(index[e.source])
+    root_out, root_in = _reachable(0, forward), _reachable(0, backward)
+    missing = [(graph.ids[0], graph.ids[k]) for k in range(n) if k not in root_out]
+    missing += [(graph.ids[k], graph.ids[0]) for k in range(n) if k not in root_in]
+    return missing
+
+
+def is_strongly_connected(graph: Graph) -> bool:
+    return not unreachable_pairs(graph)
+
+
+def omega(graph: Graph) -> np.ndarray:
+    """Left eigenvector of L for the zero eigenvalue, normalised to sum 1 (section 2.1).
+
+    Solves omega^T L = 0, 1^T omega = 1 as one least-squares system; for a strongly connected
+    graph the solution is unique and positive.
+    """
+    lap = laplacian(graph)
+    n = lap.shape[0]
+    system = np.vstack([lap.T, np.ones((1, n))])
+    rhs = np.zeros(n + 1)
+    rhs[-1] = 1.0
+    w, *_ = np.linalg.lstsq(system, rhs, rcond=None)
+    return w
+
+
+def consensus_point(graph: Graph, xbar: Sequence[float], rho: Sequence[float]) -> float:
+    """Predicted limit of every x_i (Lemma 1, Theorems 1-2).
+
+    With a common rho this is omega^T xbar. With per-agent rho_i the same argument gives
+    x = xbar + z - R w, omega^T w_dot = omega^T L x = 0 and w(0) = 0, so at consensus (z -> 0)
+    omega^T R^{-1} (xbar - c 1) = 0: c = sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i).
+    """
+    w = omega(graph)
+    xb, r = np.asarray(xbar, dtype=float), np.asarray(rho, dtype=float)
+    return float(np.sum(w * xb / r) / np.sum(w / r))

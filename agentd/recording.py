@@ -1,0 +1,89 @@
+"""Rerun layout of a run: entity paths, the graph, a blueprint like the paper's figures, and
+columnar writes of telemetry batches. Used by the observer and by `agentd simulate --record`.
+
+Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
+  /x/<id> /v/<id> /z/<id> /s/<id> /theta_hat/<id>[/<k>] /zeta/<id> /N_zeta/<id> /u/<id>
+  /dropped/<id>  malformed wire messages the agent has dropped so far
+  /graph         GraphNodes + GraphEdges (directed, information flow j -> i when a_ij > 0)
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import rerun as rr
+import rerun.blueprint as rrb
+
+from agentd.topology import Topology
+from agentd.wire import TelemetryBatch
+
+SIGNALS = {"x": "x", "v": "v", "z": "z", "s": "s", "zeta": "zeta", "n_zeta": "N_zeta",
+           "u": "u"}
+
+
+def theta_paths(agent_id: str, n_params: int) -> list[str]:
+    if n_params == 1:
+        return [f"theta_hat/{agent_id}"]
+    return [f"theta_hat/{agent_id}/{k}" for k in range(n_params)]
+
+
+def signal_paths(topo: Topology, agent_id: str) -> list[str]:
+    """Every per-step entity of one agent (what a complete recording must hold)."""
+    names = [n for n in SIGNALS.values() if topo.settings.order == 2 or n not in ("v", "s")]
+    n_params = topo.agent(agent_id).controller.n_params
+    return [f"{n}/{agent_id}" for n in names] + theta_paths(agent_id, n_params)
+
+
+def blueprint(topo: Topology) -> rrb.Blueprint:
+    second = topo.settings.order == 2
+    figures = [rrb.TimeSeriesView(origin="/x", name="positions x_i")]
+    if second:
+        figures.append(rrb.TimeSeriesView(origin="/v", name="velocities v_i"))
+    figures += [rrb.TimeSeriesView(origin="/theta_hat", name="estimates theta_hat_i"),
+                rrb.TimeSeriesView(origin="/zeta", name="Nussbaum parameters zeta_i")]
+    details = [rrb.GraphView(origin="/graph", name="graph"),
+               rrb.TimeSeriesView(origin="/z", name="PI consensus errors z_i")]
+    if second:
+        details.append(rrb.TimeSeriesView(origin="/s", name="filtered errors s_i"))
+    details += [rrb.TimeSeriesView(origin="/N_zeta", name="N(zeta_i)"),
+                rrb.TimeSeriesView(origin="/u", name="inputs u_i"),
+                rrb.TimeSeriesView(origin="/dropped", name="dropped messages")]
+    return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*figures), rrb.Tabs(*details),
+                                        column_shares=[3, 1]),
+                         collapse_panels=True)
+
+
+def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream:
+    rec = rr.RecordingStream("agentd", recording_id=run_id)
+    rec.save(path, default_blueprint=blueprint(topo))
+    ids = list(topo.graph.ids)
+    angles = [2 * math.pi * k / len(ids) for k in range(len(ids))]
+    rec.log("graph", rr.GraphNodes(ids, labels=[f"agent {i}" for i in ids],
+                                   positions=[(100 * math.cos(a), 100 * math.sin(a))
+                                              for a in angles]), static=True)
+    rec.log("graph", rr.GraphEdges([(e.source, e.listener) for e in topo.graph.edges],
+                                   graph_type="directed"), static=True)
+    return rec
+
+
+def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) -> int:
+    """Write one telemetry batch as columns; returns the number of scalars written."""
+    cols = batch.columns
+    index = [rr.TimeColumn("sim_time", duration=np.frombuffer(cols["t"], dtype=np.float64)),
+             rr.TimeColumn("step", sequence=np.arange(batch.first, batch.first + batch.count))]
+    written = 0
+    for field, name in SIGNALS.items():
+        if topo.settings.order == 1 and name in ("v", "s"):
+            continue
+        rec.send_columns(f"{name}/{batch.agent}", indexes=index,
+                         columns=rr.Scalars.columns(scalars=np.frombuffer(cols[field])))
+        written += batch.count
+    theta = np.frombuffer(batch.theta_hat, dtype=np.float64).reshape(batch.count, -1)
+    for k, path in enumerate(theta_paths(batch.agent, batch.n_params)):
+        rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=theta[:, k]))
+        written += batch.count
+    rec.send_columns(f"dropped/{batch.agent}", indexes=index,
+                     columns=rr.Scalars.columns(scalars=np.full(batch.count,
+                                                                float(batch.dropped))))
+    return written

@@ -1,0 +1,42 @@
+"""Centralised reference solver: the whole closed loop in one process, no Zenoh.
+
+It drives the same AgentIntegrator objects as the distributed agents, stage by stage, so a
+distributed exact-lockstep run must reproduce it bit for bit.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agentd.closed_loop import build_integrator
+from agentd.samples import SampleLog
+from agentd.topology import Topology
+
+
+@dataclass
+class Trajectory:
+    topology: Topology
+    samples: dict[str, SampleLog]     # per agent, n_steps + 1 samples
+    final_state: dict[str, list[float]]
+
+
+def simulate(topo: Topology) -> Trajectory:
+    s = topo.settings
+    graph = topo.graph
+    neighbours = {a.id: graph.in_neighbours(a.id) for a in topo.agents}
+    integ = {a.id: build_integrator(a, [w for _, w in neighbours[a.id]], s.dt)
+             for a in topo.agents}
+    logs = {a.id: SampleLog(s.order, a.controller.n_params) for a in topo.agents}
+    ids = [a.id for a in topo.agents]
+    for n in range(s.n_steps + 1):
+        last = n == s.n_steps
+        for stage in range(1 if last else 4):
+            out = {i: integ[i].stage_output() for i in ids}
+            for i in ids:
+                nx = [out[j][0] for j, _ in neighbours[i]]
+                nv = [out[j][1] for j, _ in neighbours[i]]
+                y_n = integ[i].y
+                sig = integ[i].advance(nx, nv, integrate=not last)
+                if stage == 0:
+                    logs[i].append(n * s.dt, y_n, sig)
+    return Trajectory(topo, logs, {i: list(integ[i].y) for i in ids})

@@ -1,0 +1,358 @@
+"""Topology files (TOML): agents, plants, gains, edges and run settings, fully validated.
+
+Loading never executes anything from the file; regressors go through agentd.expr. Every
+problem is reported as "<file>: <where>: <field>: <reason>", all of them at once.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+import tomllib
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+from agentd.control import ControllerSpec, Gains
+from agentd.expr import ExpressionError, compile_vector
+from agentd.graph import Edge, Graph, consensus_point, unreachable_pairs
+from agentd.plant import PlantParams
+
+ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+COUPLINGS = ("exact",)
+GAIN_FIELDS = {"rho": "rho", "nu": "nu", "gamma": "gamma", "lambda": "lam"}
+
+
+class TopologyError(ValueError):
+    """One or more problems in a topology file; str() lists them one per line."""
+
+    def __init__(self, problems: list[str]) -> None:
+        super().__init__("\n".join(problems))
+        self.problems = problems
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    id: str
+    x0: float
+    v0: float
+    plant: PlantParams          # hidden parameters: only the simulated plant gets these
+    controller: ControllerSpec  # what the controller may know
+    phi_text: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    order: int
+    dt: float
+    t_end: float
+    tolerance: float
+    coupling: str = "exact"
+    telemetry_batch: int = 100
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.t_end / self.dt)
+
+
+@dataclass(frozen=True)
+class Topology:
+    path: str
+    name: str
+    settings: RunSettings
+    agents: tuple[AgentSpec, ...]
+    graph: Graph
+
+    def agent(self, agent_id: str) -> AgentSpec:
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
+    def predicted_consensus(self) -> float:
+        return consensus_point(self.graph, [a.controller.xbar for a in self.agents],
+                               [a.controller.gains.rho for a in self.agents])
+
+
+class _Checker:
+    """Collects problems; typed getters return None (and record why) on bad input."""
+
+    def __init__(self, path: str) -> None:
+        self.path, self.problems = path, []
+
+    def fail(self, where: str, field: str, reason: str) -> None:
+        self.problems.append(f"{self.path}: {where}: {field}: {reason}")
+
+    def number(self, table: dict, key: str, where: str, *, default: Any = None,
+               positive: bool = False, nonzero: bool = False, prefix: str = "") -> float | None:
+        field = prefix + key
+        if key not in table:
+            if default is None:
+                self.fail(where, field, "missing")
+            return default
+        value = table[key]
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            self.fail(where, field, f"must be a number, got {type(value).__name__} {value!r}")
+            return None
+        value = float(value)
+        if not math.isfinite(value):
+            self.fail(where, field, f"must be finite, got {value!r}")
+        elif positive and value <= 0:
+            self.fail(where, field, f"must be > 0, got {value!r}")
+        elif nonzero and value == 0:
+            self.fail(where, field, "must be nonzero (Assumption 1: b_i != 0)")
+        else:
+            return value
+        return None
+
+    def numbers(self, table: dict, key: str, where: str, prefix: str = "",
+                default: Any = None) -> list[float] | None:
+        if key not in table and default is not None:
+            return list(default)
+        raw = table.get(key)
+        if raw is None:
+            self.fail(where, prefix + key, "missing")
+            return None
+        items = raw if isinstance(raw, list) else [raw]
+        out: list[float] = []
+        for k, item in enumerate(items):
+            got = self.number({key: item}, key, where, prefix=prefix)
+            if got is None:
+                self.problems[-1] = self.problems[-1].replace(
+                    f": {prefix}{key}:", f": {prefix}{key}[{k}]:", 1)
+                return None
+            out.append(got)
+        return out
+
+    def table(self, parent: dict, key: str, where: str, required: bool = True) -> dict:
+        value = parent.get(key, None)
+        if value is None:
+            if required:
+                self.fail(where, key, "missing table")
+            return {}
+        if not isinstance(value, dict):
+            self.fail(where, key, f"must be a table, got {type(value).__name__}")
+            return {}
+        return value
+
+    def unknown(self, table: dict, allowed: set[str], where: str, prefix: str = "") -> None:
+        for key in sorted(set(table) - allowed):
+            self.fail(where, prefix + key, f"unknown field (allowed: {', '.join(sorted(allowed))})")
+
+
+def load(path: str | Path) -> Topology:
+    path = str(path)
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except FileNotFoundError:
+        raise TopologyError([f"{path}: file not found"]) from None
+    except tomllib.TOMLDecodeError as exc:
+        raise TopologyError([f"{path}: not valid TOML: {exc}"]) from None
+    return parse(data, path)
+
+
+def parse(data: dict, path: str = "<topology>") -> Topology:
+    c = _Checker(path)
+    c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges"}, "file")
+    run = c.table(data, "run", "file")
+    c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch"},
+              "[run]", "run.")
+    settings = _settings(c, run)
+    order = settings.order if settings else 1
+    defaults = c.table(data, "defaults", "file", required=False)
+    c.unknown(defaults, set(GAIN_FIELDS), "[defaults]", "defaults.")
+    gains_default = {k: c.number(defaults, k, "[defaults]", positive=True, prefix="defaults.")
+                     for k in GAIN_FIELDS if k in defaults}
+
+    raw_agents = data.get("agents")
+    if not isinstance(raw_agents, list) or not raw_agents:
+        c.fail("file", "agents", "need a non-empty array of tables [[agents]]")
+        raw_agents = []
+    agents: list[AgentSpec] = []
+    seen: set[str] = set()
+    for k, raw in enumerate(raw_agents):
+        agent = _agent(c, raw, k, order, gains_default, seen)
+        if agent is not None:
+            agents.append(agent)
+
+    ids = tuple(a.id for a in agents)
+    edges = _edges(c, data.get("edges"), seen)
+    if c.problems or settings is None:
+        raise TopologyError(c.problems)
+    graph = Graph(ids, tuple(edges))
+    missing = unreachable_pairs(graph)
+    if missing:
+        pairs = ", ".join(f"{a} -> {b}" for a, b in missing[:6])
+        c.fail("edges", "graph", f"not strongly connected (Assumption 2): no path {pairs}")
+        raise TopologyError(c.problems)
+    name = data.get("name", Path(path).stem)
+    return Topology(path, str(name), settings, tuple(agents), graph)
+
+
+def _settings(c: _Checker, run: dict) -> RunSettings | None:
+    before = len(c.problems)
+    order = run.get("order")
+    if order not in (1, 2) or isinstance(order, bool):
+        c.fail("[run]", "run.order", f"must be 1 or 2, got {order!r}")
+    dt = c.number(run, "dt", "[run]", positive=True, prefix="run.")
+    t_end = c.number(run, "t_end", "[run]", positive=True, prefix="run.")
+    tol = c.number(run, "tolerance", "[run]", positive=True, prefix="run.", default=1e-3)
+    coupling = run.get("coupling", "exact")
+    if coupling not in COUPLINGS:
+        c.fail("[run]", "run.coupling", f"must be one of {COUPLINGS}, got {coupling!r}")
+    batch = run.get("telemetry_batch", 100)
+    if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
+        c.fail("[run]", "run.telemetry_batch", f"must be an integer >= 1, got {batch!r}")
+    if len(c.problems) > before:
+        return None
+    settings = RunSettings(order, dt, t_end, tol, coupling, batch)
+    return _check_grid(c, settings, "[run]")
+
+
+def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
+    n = s.n_steps
+    if n < 1 or abs(n * s.dt - s.t_end) > 1e-9 * max(1.0, s.t_end):
+        c.fail(where, "run.t_end", f"must be a whole number of steps dt={s.dt!r}, "
+                                   f"got t_end={s.t_end!r}")
+        return None
+    return s
+
+
+def with_overrides(topo: Topology, **changes: Any) -> Topology:
+    """Apply command-line overrides (dt, t_end, tolerance, ...) with the same validation."""
+    changes = {k: v for k, v in changes.items() if v is not None}
+    if not changes:
+        return topo
+    c = _Checker(topo.path)
+    for key in ("dt", "t_end", "tolerance"):
+        if key in changes:
+            c.number(changes, key, "command line", positive=True, prefix="--")
+    if "coupling" in changes and changes["coupling"] not in COUPLINGS:
+        c.fail("command line", "--coupling", f"must be one of {COUPLINGS}")
+    if c.problems:
+        raise TopologyError(c.problems)
+    settings = _check_grid(c, replace(topo.settings, **changes), "command line")
+    if settings is None:
+        raise TopologyError(c.problems)
+    return replace(topo, settings=settings)
+
+
+def _agent(c: _Checker, raw: Any, k: int, order: int, gains_default: dict,
+           seen: set[str]) -> AgentSpec | None:
+    where = f"agents[{k}]"
+    if not isinstance(raw, dict):
+        c.fail(where, "agents", f"must be a table, got {type(raw).__name__}")
+        return None
+    before = len(c.problems)
+    agent_id = raw.get("id")
+    if isinstance(agent_id, int) and not isinstance(agent_id, bool):
+        agent_id = str(agent_id)
+    if not isinstance(agent_id, str) or not ID_PATTERN.match(agent_id):
+        c.fail(where, "id", f"must be 1-64 characters of A-Z a-z 0-9 _ -, got {agent_id!r}")
+        agent_id = None
+    else:
+        where = f"agents[{k}] (id {agent_id!r})"
+        if agent_id in seen:
+            c.fail(where, "id", "duplicate agent id")
+        seen.add(agent_id)
+    c.unknown(raw, {"id", "x0", "v0", "plant", "controller"}, where)
+    x0 = c.number(raw, "x0", where)
+    v0 = c.number(raw, "v0", where, default=0.0)
+    if order == 1 and "v0" in raw:
+        c.fail(where, "v0", "only second-order agents (run.order = 2) have a velocity")
+
+    plant = c.table(raw, "plant", where)
+    c.unknown(plant, {"b", "theta", "phi"}, where, "plant.")
+    b = c.number(plant, "b", where, nonzero=True, prefix="plant.")
+    theta = c.numbers(plant, "theta", where, prefix="plant.")
+    phi_text, phi = _regressor(c, plant, where, order)
+    if theta is not None and phi_text is not None and len(theta) != len(phi_text):
+        c.fail(where, "plant.theta", f"has {len(theta)} entries but plant.phi has "
+                                     f"{len(phi_text)} (theta_i and phi_i must both be in R^l_i)")
+
+    ctrl = c.table(raw, "controller", where, required=False)
+    c.unknown(ctrl, {"xbar", "theta_hat0", "zeta0", *GAIN_FIELDS}, where, "controller.")
+    xbar = c.number(ctrl, "xbar", where, default=x0 if x0 is not None else 0.0,
+                    prefix="controller.")
+    gains = {}
+    for name, attr in GAIN_FIELDS.items():
+        if name in ctrl:
+            gains[attr] = c.number(ctrl, name, where, positive=True, prefix="controller.")
+        elif name in gains_default:
+            gains[attr] = gains_default[name]
+        elif name == "lambda" and order == 1:
+            gains[attr] = 0.0
+        else:
+            c.fail(where, f"controller.{name}", "missing (and no [defaults] value)")
+    n_params = len(phi_text) if phi_text else 0
+    theta_hat0 = c.numbers(ctrl, "theta_hat0", where, prefix="controller.",
+                           default=[0.0] * n_params)
+    if theta_hat0 is not None and phi_text is not None and len(theta_hat0) != n_params:
+        c.fail(where, "controller.theta_hat0", f"has {len(theta_hat0)} entries, "
+                                               f"phi has {n_params}")
+    zeta0 = c.number(ctrl, "zeta0", where, default=0.0, prefix="controller.")
+    if len(c.problems) > before or agent_id is None:
+        return None
+    g = Gains(**gains)
+    return AgentSpec(
+        id=agent_id, x0=x0, v0=v0 if order == 2 else 0.0,
+        plant=PlantParams(order, b, tuple(theta), phi),
+        controller=ControllerSpec(order, xbar, g, phi, n_params, tuple(theta_hat0), zeta0),
+        phi_text=tuple(phi_text))
+
+
+def _regressor(c: _Checker, plant: dict, where: str, order: int):
+    raw = plant.get("phi")
+    if raw is None:
+        c.fail(where, "plant.phi", "missing")
+        return None, None
+    texts = raw if isinstance(raw, list) else [raw]
+    if not texts or not all(isinstance(t, str) for t in texts):
+        c.fail(where, "plant.phi", "must be an expression string or a non-empty list of them")
+        return None, None
+    variables = ("x",) if order == 1 else ("x", "v")
+    for k, text in enumerate(texts):
+        try:
+            compile_vector([text], variables)
+        except ExpressionError as exc:
+            c.fail(where, f"plant.phi[{k}]", f"{exc} in {text!r}")
+            return None, None
+    return texts, compile_vector(texts, variables)
+
+
+def _edges(c: _Checker, raw: Any, ids: set[str]) -> list[Edge]:
+    if not isinstance(raw, list) or not raw:
+        c.fail("file", "edges", "need a non-empty array of tables [[edges]]")
+        return []
+    edges: list[Edge] = []
+    seen: set[tuple[str, str]] = set()
+    for k, e in enumerate(raw):
+        where = f"edges[{k}]"
+        if not isinstance(e, dict):
+            c.fail(where, "edges", f"must be a table, got {type(e).__name__}")
+            continue
+        c.unknown(e, {"from", "to", "weight"}, where)
+        ends = []
+        for key in ("from", "to"):
+            value = e.get(key)
+            if isinstance(value, int) and not isinstance(value, bool):
+                value = str(value)
+            if value is None:
+                c.fail(where, key, "missing")
+            elif value not in ids:
+                c.fail(where, key, f"unknown agent id {value!r}")
+            else:
+                ends.append(value)
+        weight = c.number(e, "weight", where, positive=True, default=1.0)
+        if len(ends) != 2 or weight is None:
+            continue
+        source, listener = ends
+        if source == listener:
+            c.fail(where, "to", f"self-loop on agent {source!r} is not allowed")
+        elif (source, listener) in seen:
+            c.fail(where, "to", f"duplicate edge {source!r} -> {listener!r}")
+        else:
+            seen.add((source, listener))
+            edges.append(Edge(listener=listener, source=source, weight=weight))
+    return edges
