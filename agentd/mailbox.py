@@ -37,7 +37,7 @@ class Mailbox:
         try:
             value = decode_stage(payload, sender)
         except WireError as exc:
-            self._drop(str(exc).split(":")[0][:60])
+            self._drop(str(exc)[:80])
             return
         tag = value.step * STAGES + value.stage
         if tag < self._current:

@@ -87,3 +87,17 @@ def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) ->
                      columns=rr.Scalars.columns(scalars=np.full(batch.count,
                                                                 float(batch.dropped))))
     return written
+
+
+def record_trajectory(path: str, traj) -> int:
+    """Record a centralised trajectory (agentd.reference.Trajectory) with the same layout."""
+    topo = traj.topology
+    rec = open_recording(path, topo, f"simulate-{topo.name}")
+    written = 0
+    for agent_id, log in traj.samples.items():
+        batch = TelemetryBatch(agent_id, 0, len(log), log.n_params, True, 0, log.columns,
+                               log.theta_hat)
+        written += log_batch(rec, topo, batch)
+    rec.flush()
+    rec.disconnect()
+    return written

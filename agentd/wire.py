@@ -79,7 +79,8 @@ def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes
 def _get(msg: dict, key: str, kind: type | tuple[type, ...]):
     value = msg.get(key)
     if isinstance(value, bool) or not isinstance(value, kind):
-        raise WireError(f"field {key!r} missing or not {kind}")
+        kinds = kind if isinstance(kind, tuple) else (kind,)
+        raise WireError(f"field {key!r} missing or not {'/'.join(k.__name__ for k in kinds)}")
     return value
 
 

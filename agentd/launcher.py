@@ -1,0 +1,227 @@
+"""The launcher: one OS process per agent plus an observer, on one machine.
+
+It opens a Zenoh session listening on 127.0.0.1 (the rendezvous every child connects to;
+gossip then lets the children find each other), starts the children in their own process
+groups, relays their progress, stops all of them when one fails or on Ctrl-C, and prints the
+summary. Children report JSON lines on stdout; their stderr is shown prefixed.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import secrets
+import signal
+import socket
+import sys
+import time
+from dataclasses import dataclass, field
+
+from agentd.summary import format_table, summarize
+from agentd.topology import Topology
+from agentd.zconfig import NetworkOptions, open_session
+
+EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
+STOP_GRACE_S = 5.0
+
+
+def new_run_id() -> str:
+    return time.strftime("%Y%m%d-%H%M%S") + "-" + secrets.token_hex(3)
+
+
+def free_loopback_endpoint() -> str:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return f"tcp/127.0.0.1:{s.getsockname()[1]}"
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    run_id: str
+    record: str | None                    # .rrd path, or None for no observer
+    child_args: tuple[str, ...] = ()      # overrides passed through to every child
+    agents: tuple[str, ...] = ()          # subset to start here (empty: all)
+    start_timeout: float = 30.0
+    json_path: str | None = None
+    quiet: bool = False
+
+
+@dataclass
+class Child:
+    name: str
+    proc: asyncio.subprocess.Process
+    events: list[dict] = field(default_factory=list)
+    step: int = 0
+
+
+class Launcher:
+    def __init__(self, topo: Topology, opts: LaunchOptions, net: NetworkOptions) -> None:
+        self.topo, self.opts, self.net = topo, opts, net
+        self.children: list[Child] = []
+        self.failed: list[tuple[str, int]] = []
+        self.interrupted = False
+        self._stop = asyncio.Event()
+
+    def _command(self, role: str, *extra: str) -> list[str]:
+        return [sys.executable, "-m", "agentd", role, self.topo.path,
+                "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
+                *self.opts.child_args, *self.child_net.to_args(), *extra]
+
+    async def _spawn(self, name: str, cmd: list[str]) -> None:
+        proc = await asyncio.create_subprocess_exec(
+            *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
+        self.children.append(Child(name, proc))
+
+    async def _read_events(self, child: Child) -> None:
+        async for line in child.proc.stdout:
+            try:
+                event = json.loads(line)
+            except ValueError:
+                self._say(f"[{child.name}] {line.decode(errors='replace').rstrip()}")
+                continue
+            if event.get("event") == "progress":
+                child.step = event["step"]
+            else:
+                child.events.append(event)
+
+    async def _relay_stderr(self, child: Child) -> None:
+        async for line in child.proc.stderr:
+            self._say(f"[{child.name}] {line.decode(errors='replace').rstrip()}")
+
+    async def _watch(self, child: Child) -> None:
+        await asyncio.gather(self._read_events(child), self._relay_stderr(child))
+        code = await child.proc.wait()
+        if code != 0 and not self._stop.is_set():
+            self.failed.append((child.name, code))
+            self._say(f"launcher: {child.name} exited with code {code}; stopping the run")
+            self._stop.set()
+
+    def _say(self, text: str) -> None:
+        print(text, file=sys.stderr, flush=True)
+
+    async def _progress(self, t0: float) -> None:
+        steps = self.topo.settings.n_steps
+        tty = sys.stderr.isatty()
+        while True:
+            await asyncio.sleep(1.0)
+            agents = [c for c in self.children if c.name != "observer"]
+            if self.opts.quiet or not agents:
+                continue
+            n = min(c.step for c in agents)
+            line = (f"step {n}/{steps} ({100 * n / steps:4.1f} %)  t = {n * self.topo.settings.dt:.2f} s"
+                    f"  wall {time.perf_counter() - t0:.1f} s")
+            print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr,
+                  flush=True)
+
+    async def _terminate(self) -> None:
+        """SIGTERM to every child still running; SIGKILL after a grace period."""
+        alive = [c for c in self.children if c.proc.returncode is None]
+        for c in alive:
+            _signal_group(c.proc.pid, signal.SIGTERM)
+        try:
+            await asyncio.wait_for(asyncio.gather(*(c.proc.wait() for c in alive)),
+                                   STOP_GRACE_S)
+        except TimeoutError:
+            for c in alive:
+                if c.proc.returncode is None:
+                    self._say(f"launcher: {c.name} did not stop within {STOP_GRACE_S:g} s; "
+                              "killed")
+                    _signal_group(c.proc.pid, signal.SIGKILL)
+            await asyncio.gather(*(c.proc.wait() for c in alive))
+
+    def _interrupt(self) -> None:
+        if not self.interrupted:
+            self.interrupted = True
+            self._say("\nlauncher: interrupted; stopping every process")
+        self._stop.set()
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, self._interrupt)
+        t0 = time.perf_counter()
+        hub_listen = self.net.listen or (free_loopback_endpoint(),)
+        hub = open_session(NetworkOptions(self.net.connect, hub_listen, self.net.config_file))
+        self.child_net = NetworkOptions(tuple(_connectable(e) for e in hub_listen)
+                                        + self.net.connect, (), self.net.config_file)
+        watchers: list[asyncio.Task] = []
+        progress = asyncio.create_task(self._progress(t0))
+        try:
+            if self.opts.record:
+                await self._spawn("observer", self._command("observer", "--out",
+                                                             self.opts.record))
+            for a in self.opts.agents or [a.id for a in self.topo.agents]:
+                await self._spawn(f"agent {a}",
+                                  self._command("agent", "--id", a,
+                                                *(["--record"] if self.opts.record else [])))
+            watchers = [asyncio.create_task(self._watch(c)) for c in self.children]
+            all_done = asyncio.ensure_future(asyncio.gather(*watchers))
+            stop = asyncio.ensure_future(self._stop.wait())
+            await asyncio.wait([all_done, stop], return_when=asyncio.FIRST_COMPLETED)
+            if self._stop.is_set():
+                await self._terminate()
+            await all_done
+            stop.cancel()
+        finally:
+            progress.cancel()
+            if any(c.proc.returncode is None for c in self.children):
+                await self._terminate()
+            hub.close()
+        if sys.stderr.isatty() and not self.opts.quiet:
+            print(file=sys.stderr)
+        return self._report(time.perf_counter() - t0)
+
+    def _results(self) -> dict[str, dict]:
+        out = {}
+        for c in self.children:
+            for e in c.events:
+                if e.get("event") in ("result", "recorded"):
+                    out[e.get("id", "observer")] = e
+        return out
+
+    def _report(self, wall: float) -> int:
+        results = self._results()
+        ids = [a.id for a in self.topo.agents]
+        if self.interrupted:
+            return EXIT_INTERRUPTED
+        if self.failed or any(i not in results for i in ids):
+            names = ", ".join(f"{n} (exit {c})" for n, c in self.failed) or "unknown"
+            self._say(f"launcher: run failed: {names}")
+            return EXIT_CHILD_FAILED
+        finals = {i: (results[i]["state"][0],
+                      results[i]["state"][1] if self.topo.settings.order == 2 else 0.0)
+                  for i in ids}
+        summary = summarize(self.topo, finals)
+        extra = {i: {"dropped": results[i]["dropped"], "cpu_s": f"{results[i]['cpu_s']:.2f}",
+                     "rss_MB": f"{results[i]['rss_mb']:.0f}"} for i in ids}
+        print(format_table(summary, extra))
+        print(f"wall time {wall:.2f} s for {len(ids)} agent processes, run id "
+              f"{self.opts.run_id}")
+        observer = results.get("observer")
+        if observer:
+            print(f"recorded {observer['scalars']} scalars to {observer['path']}")
+        if self.opts.json_path:
+            with open(self.opts.json_path, "w") as fh:
+                json.dump({"summary": summary, "wall_s": wall, "run_id": self.opts.run_id,
+                           "agents": {i: results[i] for i in ids}, "observer": observer},
+                          fh, indent=1)
+        return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED
+
+
+def _connectable(listen_endpoint: str) -> str:
+    """The endpoint a local child connects to for a listen endpoint of the launcher."""
+    return (listen_endpoint.replace("0.0.0.0", "127.0.0.1")
+            .replace("[::]", "[::1]"))
+
+
+def _signal_group(pid: int, sig: int) -> None:
+    try:
+        os.killpg(pid, sig)
+    except ProcessLookupError:
+        pass
+
+
+def main(topo: Topology, opts: LaunchOptions, net: NetworkOptions) -> int:
+    return asyncio.run(Launcher(topo, opts, net).run())

@@ -1,0 +1,49 @@
+"""Read an agentd recording back (tests, benchmarks, users' own analysis).
+
+Uses rerun.chunk.RrdReader, which also reads what was flushed by a writer that was killed.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+from rerun.chunk import RrdReader
+
+
+@dataclass
+class Recording:
+    series: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    """entity path (no leading '/') -> (step indices, values), sorted by step."""
+    static: dict[str, dict[str, list]] = field(default_factory=dict)
+    """entity path -> column name -> values, for static data such as the graph."""
+
+    def steps(self, path: str) -> np.ndarray:
+        return self.series[path][0]
+
+    def values(self, path: str) -> np.ndarray:
+        return self.series[path][1]
+
+
+def read(path: str) -> Recording:
+    parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
+    out = Recording()
+    for chunk in RrdReader(path).stream().to_chunks():
+        entity = chunk.entity_path.lstrip("/")
+        batch = chunk.to_record_batch()
+        if chunk.is_static:
+            for name in batch.schema.names:
+                if not name.startswith("rerun."):
+                    out.static.setdefault(entity, {})[name] = batch.column(name).to_pylist()
+            continue
+        if "Scalars:scalars" not in batch.schema.names:
+            continue
+        steps = np.asarray(batch.column("step").to_numpy(zero_copy_only=False), dtype=np.int64)
+        values = batch.column("Scalars:scalars").flatten().to_numpy(zero_copy_only=False)
+        parts.setdefault(entity, []).append((steps, np.asarray(values, dtype=np.float64)))
+    for entity, chunks in parts.items():
+        steps = np.concatenate([s for s, _ in chunks])
+        values = np.concatenate([v for _, v in chunks])
+        order = np.argsort(steps, kind="stable")
+        out.series[entity] = (steps[order], values[order])
+    return out

@@ -1,0 +1,205 @@
+"""Process-level tests: real agent and observer processes, real Zenoh sessions on loopback,
+real .rrd files. Nothing here is mocked."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agentd import rrd, wire
+from agentd.recording import signal_paths
+from agentd.reference import simulate
+from agentd.topology import load, with_overrides
+from agentd.launcher import free_loopback_endpoint
+from agentd.zconfig import NetworkOptions, open_session
+from conftest import FIRST, SECOND, agentd
+
+pytestmark = pytest.mark.process
+
+
+def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 400):
+    out = tmp_path / "result.json"
+    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
+    data = json.loads(out.read_text()) if out.exists() else None
+    return result, data
+
+
+def processes_with(text: str) -> list[int]:
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline:
+            found.append(int(pid))
+    return found
+
+
+@pytest.mark.parametrize("path", [FIRST, SECOND], ids=["case1-first-order",
+                                                        "case2-second-order"])
+def test_paper_case_reaches_the_predicted_consensus_point(path, tmp_path):
+    topo = load(path)
+    rec = tmp_path / "run.rrd"
+    result, data = launch(path, tmp_path, "--record", rec)
+    assert result.returncode == 0, result.stderr
+    summary = data["summary"]
+    assert summary["predicted"] == pytest.approx(8 / 3, abs=1e-15)
+    assert summary["reached"] and summary["error"] <= 1e-3
+    for agent in data["agents"].values():
+        assert agent["steps"] == topo.settings.n_steps
+        assert abs(agent["state"][0] - 8 / 3) <= 1e-3
+    assert "consensus REACHED" in result.stdout and "omega^T xbar" in result.stdout
+    # The recording holds every step of every agent's signals.
+    recording = rrd.read(str(rec))
+    steps = np.arange(topo.settings.n_steps + 1)
+    for a in topo.agents:
+        for entity in signal_paths(topo, a.id):
+            assert np.array_equal(recording.steps(entity), steps), entity
+        assert recording.values(f"x/{a.id}")[-1] == data["agents"][a.id]["state"][0]
+    check = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rec)],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+@pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])
+def test_distributed_run_equals_the_centralised_solver(path, tmp_path):
+    t_end = "4"
+    topo = with_overrides(load(path), t_end=float(t_end))
+    reference = simulate(topo)
+    rec = tmp_path / "short.rrd"
+    result, data = launch(path, tmp_path, "--t-end", t_end, "--record", rec)
+    assert result.returncode == 1, result.stderr            # too short to reach consensus
+    assert "consensus NOT reached" in result.stdout
+    for a in topo.agents:
+        got, want = data["agents"][a.id]["state"], reference.final_state[a.id]
+        assert max(abs(g - w) for g, w in zip(got, want, strict=True)) <= 1e-12
+        assert got == want                                   # in fact bit for bit
+    # The recording equals the reference samples at every step, signal by signal.
+    recording = rrd.read(str(rec))
+    for a in topo.agents:
+        log = reference.samples[a.id]
+        for field in ["x", "z", "zeta", "n_zeta", "u"] + (["v", "s"] if topo.settings.order
+                                                          == 2 else []):
+            name = {"n_zeta": "N_zeta"}.get(field, field)
+            assert np.array_equal(recording.values(f"{name}/{a.id}"),
+                                  np.array(log.columns[field])), (a.id, field)
+        assert np.array_equal(recording.values(f"theta_hat/{a.id}"), np.array(log.theta_hat))
+    graph = recording.static["graph"]
+    assert graph["GraphNodes:node_ids"] == [["1", "2", "3", "4"]]
+    edges = {(e["first"], e["second"]) for e in graph["GraphEdges:edges"][0]}
+    assert edges == {(e.source, e.listener) for e in topo.graph.edges}
+    assert graph["GraphEdges:graph_type"] == [[2]]          # directed
+
+
+def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
+    run_id = f"sigint-{os.getpid()}"
+    rec = tmp_path / "interrupted.rrd"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(FIRST), "--record", str(rec),
+         "--run-id", run_id], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    # Wait until the agents are stepping (progress lines on stderr).
+    deadline = time.monotonic() + 60
+    for line in proc.stderr:
+        if line.startswith("step ") and not line.startswith("step 0/"):
+            break
+        assert time.monotonic() < deadline, "no progress"
+    assert len(processes_with(run_id)) == 6                  # launcher + observer + 4 agents
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 130, err
+    time.sleep(0.2)
+    assert processes_with(run_id) == [], "children left behind"
+    recording = rrd.read(str(rec))
+    assert len(recording.steps("x/1")) > 10
+    check = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rec)],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+MALFORMED = [
+    b"\x00\x01garbage",
+    msgpack.packb([1, 2]),
+    msgpack.packb({"ver": 99, "id": "1", "step": 0, "stage": 0, "x": 1.0, "v": 0.0}),
+    msgpack.packb({"ver": 1, "id": "2", "step": 5, "stage": 0, "x": 1.0, "v": 0.0}),
+    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 7, "x": 1.0, "v": 0.0}),
+    msgpack.packb({"ver": 1, "id": "1", "step": 3, "stage": 1, "x": "NaN", "v": 0.0}),
+    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": float("nan"), "v": 0.0}),
+    msgpack.packb({"ver": 1, "id": "1", "step": 10 ** 9, "stage": 0, "x": 1.0, "v": 0.0}),
+]
+
+
+def test_malformed_messages_are_dropped_counted_and_the_run_completes(tmp_path):
+    t_end = "6"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    reference = simulate(topo)
+    run_id = f"inject-{os.getpid()}"
+    endpoint = free_loopback_endpoint()
+    stop = threading.Event()
+    sent = {"n": 0}
+
+    def inject() -> None:
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        stage = session.declare_publisher(wire.stage_key(run_id, "1"))
+        telemetry = session.declare_publisher(wire.telemetry_key(run_id, "2"))
+        try:
+            while not stop.is_set():
+                for payload in MALFORMED:
+                    stage.put(payload)
+                    telemetry.put(payload)
+                    sent["n"] += 1
+                time.sleep(0.005)
+        finally:
+            stage.undeclare()
+            telemetry.undeclare()
+            session.close()
+
+    injector = threading.Thread(target=inject)
+    injector.start()
+    try:
+        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
+                              "--listen", endpoint, "--record", tmp_path / "inject.rrd")
+    finally:
+        stop.set()
+        injector.join(timeout=30)
+    assert sent["n"] > 0
+    assert result.returncode == 1, result.stderr             # 6 s: not yet at consensus
+    # Agent 4 is the only listener of agent 1's stage key: it dropped and counted them.
+    victim = data["agents"]["4"]
+    assert victim["dropped"] > 0, victim
+    reasons = victim["drop_reasons"]
+    assert sum(reasons.values()) == victim["dropped"]
+    for expected in ("not msgpack: ExtraData", "not a msgpack map", "unsupported version 99",
+                     "sender '2' does not match key of '1'", "bad tag (0, 7)",
+                     "field 'x' missing or not float/int", "non-finite stage value",
+                     "tag too far ahead"):
+        assert reasons.get(expected, 0) > 0, (expected, reasons)
+    assert all(data["agents"][i]["dropped"] == 0 for i in ("1", "2", "3"))
+    assert data["observer"]["bad_messages"] > 0
+    for a in topo.agents:                                    # and the result is unchanged
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id]
+    recording = rrd.read(str(tmp_path / "inject.rrd"))
+    recorded_drops = recording.values("dropped/4")
+    assert 0 < recorded_drops[-1] <= victim["dropped"]      # injection went on after the end
+    assert (np.diff(recorded_drops) >= 0).all()
+
+
+def test_missing_neighbour_gives_a_clear_error_not_a_hang(tmp_path):
+    t0 = time.monotonic()
+    result = agentd("agent", FIRST, "--id", "1", "--run-id", f"alone-{os.getpid()}",
+                    "--start-timeout", "1.5", timeout=60)
+    assert result.returncode == 3
+    assert "agent 1: after 1.5 s still missing: agent 2, agent 4" in result.stderr
+    assert time.monotonic() - t0 < 30
