@@ -1,20 +1,27 @@
 """One agent as its own asyncio process with its own Zenoh session.
 
-Protocol (README "Runtime protocol"): declare subscriptions to the in-neighbours' stage keys,
-then the `alive` token; wait until in- and out-neighbours (and the observer, when recording)
-are alive; then, per RK4 stage, publish the own stage value tagged (step, stage) and wait for
-the same tag from every in-neighbour. After the last sample, declare `done` and stay until
-every out-neighbour is done and the observer has recorded this agent, serving history
-queries for telemetry the observer missed. Events go to stdout as JSON lines.
+Protocol (README "Distributed execution"): declare subscriptions to the in-neighbours' stage
+keys, then the `alive` token; wait until in- and out-neighbours (and the observer, when
+recording) are alive; then, per RK4 stage, publish the own stage value tagged (step, stage)
+and wait for the same tag from every in-neighbour. After the last sample, declare `done` and
+stay until every out-neighbour is done and the observer has recorded this agent, serving
+history queries for telemetry the observer missed. Events go to stdout as JSON lines.
+
+The asyncio loop is the control plane (liveliness, signals, queries, progress, watchdog).
+The lockstep itself runs in one worker thread that blocks on Zenoh FIFO channels, so no
+Python code runs on Zenoh's threads in the hot path (see tools/floor.py for the cost of the
+alternatives). The control plane stops a blocked worker with a session-local wake-up put.
 """
 
 from __future__ import annotations
 
 import asyncio
 import json
+import os
 import resource
 import signal
 import sys
+import threading
 import time
 from dataclasses import dataclass
 
@@ -23,12 +30,14 @@ import zenoh
 from agentd import wire
 from agentd.closed_loop import NonFiniteState, build_integrator
 from agentd.mailbox import Mailbox, NeighbourLost
-from agentd.presence import Presence, post
+from agentd.presence import Presence
 from agentd.samples import SampleLog
 from agentd.topology import Topology
 from agentd.zconfig import NetworkOptions, open_session
 
 EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
+FIFO_CAPACITY = 1 << 14       # stage messages buffered per neighbour before Zenoh waits
+WAKE = b"agentd-wake"         # session-local payload that unblocks the lockstep thread
 
 
 @dataclass(frozen=True)
@@ -55,21 +64,32 @@ class Agent:
         self.integrator = build_integrator(spec, [w for _, w in self.in_nbrs], topo.settings.dt)
         self.log = SampleLog(topo.settings.order, spec.controller.n_params)
         self.mailbox = Mailbox([j for j, _ in self.in_nbrs],
-                               max_lead_steps=len(topo.agents) + 1)
+                               max_lead_steps=len(topo.agents) + 1, receive=self._receive)
         self.history: list[bytes] = []   # every telemetry batch sent, for replay
         self._declared: list = []
+        self._stage_subs: dict = {}
+        self.step = 0                    # last step started by the lockstep thread
+
+    def _receive(self, j: str) -> bytes:
+        return self._stage_subs[j].recv().payload.to_bytes()
+
+    def _abort(self, error: Exception) -> None:
+        """Stop the lockstep thread (from the control plane)."""
+        self.mailbox.abort(error)
+        for j, _ in self.in_nbrs:
+            self.session.put(wire.stage_key(self.opts.run_id, j), WAKE,
+                             allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
     # -- Zenoh plumbing ------------------------------------------------------------------
     def _open(self, loop: asyncio.AbstractEventLoop) -> None:
         run, me = self.opts.run_id, self.id
         self.session = open_session(self.net)
         for j, _ in self.in_nbrs:
-            self._declared.append(self.session.declare_subscriber(
-                wire.stage_key(run, j),
-                lambda sample, j=j: post(loop, self.mailbox.deliver, j,
-                                         sample.payload.to_bytes())))
+            self._stage_subs[j] = self.session.declare_subscriber(
+                wire.stage_key(run, j), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
+            self._declared.append(self._stage_subs[j])
         self.stage_pub = self.session.declare_publisher(
-            wire.stage_key(run, me), express=True,
+            wire.stage_key(run, me), express=os.environ.get("AGENTD_EXPRESS", "1") == "1",
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
         # Telemetry never blocks the agent: a full queue drops, the observer asks again.
@@ -87,7 +107,7 @@ class Agent:
 
         def on_change(key: str, alive: bool) -> None:
             if not alive and key in in_alive and self.running:
-                self.mailbox.fail(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
+                self._abort(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
 
         self.running = False
         self.presence = Presence(self.session, loop, keys, on_change)
@@ -139,29 +159,65 @@ class Agent:
         self.telemetry_pub.put(payload)
         self.log.clear()
 
-    async def _integrate(self) -> None:
+    def _lockstep(self) -> None:
+        """The exact-lockstep loop (lockstep thread): 4 exchanges per RK4 step, plus one
+        stage-0 exchange at t_end for the last sample's signals."""
         s = self.topo.settings
-        integ, mailbox, me = self.integrator, self.mailbox, self.id
-        put, encode = self.stage_pub.put, wire.encode_stage
-        loop = asyncio.get_running_loop()
-        next_progress = loop.time() + self.opts.progress_interval
-        self.running = True
+        integ, collect, me = self.integrator, self.mailbox.collect, self.id
+        put, encode, log = self.stage_pub.put, wire.encode_stage, self.log
         for n in range(s.n_steps + 1):
+            self.step = n
             last = n == s.n_steps
             for stage in range(1 if last else 4):
                 x, v = integ.stage_output()
                 put(encode(me, n, stage, x, v))
-                nx, nv = await mailbox.collect(n, stage, self.opts.stall_timeout)
+                nx, nv = collect(n, stage)
                 y_n = integ.y
                 signals = integ.advance(nx, nv, integrate=not last)
                 if stage == 0:
-                    self.log.append(n * s.dt, y_n, signals)
-            if len(self.log) == s.telemetry_batch or last:
+                    log.append(n * s.dt, y_n, signals)
+            if len(log) == s.telemetry_batch or last:
                 self._flush_telemetry(final=last)
-            if loop.time() >= next_progress:
-                emit("progress", id=me, step=n, steps=s.n_steps)
-                next_progress = loop.time() + self.opts.progress_interval
+
+    async def _integrate(self) -> None:
+        """Run the lockstep thread; meanwhile report progress and watch for stalls."""
+        loop = asyncio.get_running_loop()
+        done = loop.create_future()
+        failure: list[BaseException] = []
+
+        def body() -> None:
+            try:
+                self._lockstep()
+            except BaseException as exc:  # handed to the control plane
+                failure.append(exc)
+            finally:
+                loop.call_soon_threadsafe(lambda: done.done() or done.set_result(None))
+
+        self.running = True
+        self._thread = threading.Thread(target=body, name=f"lockstep-{self.id}", daemon=True)
+        self._thread.start()
+        last_tag, since = -1, loop.time()
+        while not done.done():
+            await asyncio.wait([done], timeout=self.opts.progress_interval)
+            emit("progress", id=self.id, step=self.step, steps=self.topo.settings.n_steps)
+            tag = self.mailbox.current
+            if tag != last_tag:
+                last_tag, since = tag, loop.time()
+            elif loop.time() - since > self.opts.stall_timeout:
+                step, stage = divmod(tag, 4)
+                self._abort(NeighbourLost(
+                    f"no stage value from {self.mailbox.waiting_on!r} for step {step} stage "
+                    f"{stage} within {self.opts.stall_timeout:g} s"))
+                since = float("inf")
         self.running = False
+        if failure:
+            raise failure[0]
+
+    def _stop_lockstep(self) -> None:
+        thread = getattr(self, "_thread", None)
+        if thread is not None and thread.is_alive():
+            self._abort(NeighbourLost("stopped"))
+            thread.join(timeout=5.0)
 
     async def _finish(self) -> bool:
         run = self.opts.run_id
@@ -206,6 +262,7 @@ class Agent:
             print(f"agent {self.id}: run failed: {exc}", file=sys.stderr)
             return EXIT_RUN_FAILED
         finally:
+            self._stop_lockstep()
             self._close()
 
 

@@ -110,8 +110,9 @@ class Launcher:
             if self.opts.quiet or not agents:
                 continue
             n = min(c.step for c in agents)
-            line = (f"step {n}/{steps} ({100 * n / steps:4.1f} %)  t = {n * self.topo.settings.dt:.2f} s"
-                    f"  wall {time.perf_counter() - t0:.1f} s")
+            line = (f"step {n}/{steps} ({100 * n / steps:4.1f} %)  "
+                    f"t = {n * self.topo.settings.dt:.2f} s  "
+                    f"wall {time.perf_counter() - t0:.1f} s")
             print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr,
                   flush=True)
 
@@ -205,6 +206,7 @@ class Launcher:
         if self.opts.json_path:
             with open(self.opts.json_path, "w") as fh:
                 json.dump({"summary": summary, "wall_s": wall, "run_id": self.opts.run_id,
+                           "launcher_cpu_s": time.process_time(),
                            "agents": {i: results[i] for i in ids}, "observer": observer},
                           fh, indent=1)
         return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED

@@ -1,13 +1,14 @@
 """Lockstep mailbox: stage values from in-neighbours, keyed by (step, stage).
 
-Early messages are buffered; messages that are malformed, stale, duplicated or too far
-ahead are dropped and counted. Lives in the asyncio thread (no locks needed).
+It lives in the agent's lockstep thread and pulls payloads from one blocking receive function
+per neighbour (a Zenoh FIFO channel in the agent). Early messages are buffered; messages that
+are malformed, stale, duplicated or too far ahead are dropped and counted. Another thread
+stops a blocked `collect` with `abort(error)` followed by a wake-up payload.
 """
 
 from __future__ import annotations
 
-import asyncio
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 from agentd.wire import WireError, decode_stage
 
@@ -19,14 +20,16 @@ class NeighbourLost(RuntimeError):
 
 
 class Mailbox:
-    def __init__(self, neighbours: Sequence[str], max_lead_steps: int) -> None:
+    def __init__(self, neighbours: Sequence[str], max_lead_steps: int,
+                 receive: Callable[[str], bytes]) -> None:
         self.neighbours = tuple(neighbours)
         self.max_lead = max_lead_steps * STAGES
         self.dropped = 0
         self.drop_reasons: dict[str, int] = {}
-        self._buffer: dict[int, dict[str, tuple[float, float]]] = {}
-        self._current = 0                    # tag index step * 4 + stage being awaited
-        self._waiter: asyncio.Future | None = None
+        self.current = 0                     # tag step * 4 + stage being collected
+        self.waiting_on: str | None = None   # neighbour `collect` is blocked on, if any
+        self._receive = receive
+        self._buffer: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in neighbours}
         self._failure: Exception | None = None
 
     def _drop(self, reason: str) -> None:
@@ -40,46 +43,38 @@ class Mailbox:
             self._drop(str(exc)[:80])
             return
         tag = value.step * STAGES + value.stage
-        if tag < self._current:
+        if tag < self.current:
             self._drop("stale tag")
-            return
-        if tag > self._current + self.max_lead:
+        elif tag > self.current + self.max_lead:
             self._drop("tag too far ahead")
-            return
-        slot = self._buffer.setdefault(tag, {})
-        if sender in slot:
+        elif tag in self._buffer[sender]:
             self._drop("duplicate tag")
-            return
-        slot[sender] = (value.x, value.v)
-        if tag == self._current and len(slot) == len(self.neighbours):
-            self._wake()
+        else:
+            self._buffer[sender][tag] = (value.x, value.v)
 
-    def fail(self, error: Exception) -> None:
-        """A neighbour left: the run cannot complete."""
+    def abort(self, error: Exception) -> None:
+        """Make the next (or the blocked) collect raise `error`; the caller then wakes the
+        receive function the mailbox is blocked on."""
         self._failure = error
-        self._wake()
 
-    def _wake(self) -> None:
-        if self._waiter is not None and not self._waiter.done():
-            self._waiter.set_result(None)
-
-    async def collect(self, step: int, stage: int, timeout: float
-                      ) -> tuple[list[float], list[float]]:
-        """Neighbours' (x, v) for this tag, in neighbour order."""
+    def collect(self, step: int, stage: int) -> tuple[list[float], list[float]]:
+        """Neighbours' (x, v) for this tag, in neighbour order; blocks until all are in."""
         tag = step * STAGES + stage
-        self._current = tag
-        slot = self._buffer.get(tag)
-        while slot is None or len(slot) < len(self.neighbours):
-            if self._failure:
-                raise self._failure
-            self._waiter = asyncio.get_running_loop().create_future()
-            try:
-                await asyncio.wait_for(self._waiter, timeout)
-            except TimeoutError:
-                missing = [j for j in self.neighbours if j not in (slot or {})]
-                raise NeighbourLost(f"no stage value from {missing} for step {step} stage "
-                                    f"{stage} within {timeout:g} s") from None
-            slot = self._buffer.get(tag)
-        del self._buffer[tag]
-        self._current = tag + 1
-        return ([slot[j][0] for j in self.neighbours], [slot[j][1] for j in self.neighbours])
+        self.current = tag
+        xs, vs = [], []
+        for j in self.neighbours:
+            slot = self._buffer[j]
+            while tag not in slot:
+                if self._failure is not None:
+                    raise self._failure
+                self.waiting_on = j
+                payload = self._receive(j)
+                if self._failure is not None:
+                    raise self._failure
+                self.deliver(j, payload)
+            x, v = slot.pop(tag)
+            xs.append(x)
+            vs.append(v)
+        self.waiting_on = None
+        self.current = tag + 1
+        return xs, vs

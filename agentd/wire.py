@@ -9,6 +9,7 @@ import math
 import sys
 from array import array
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import msgpack
 
@@ -63,8 +64,7 @@ def recorded_key(run: str, agent: str) -> str:
 
 # --- stage messages ---------------------------------------------------------------------
 
-@dataclass(frozen=True)
-class StageValue:
+class StageValue(NamedTuple):
     step: int
     stage: int
     x: float
@@ -100,10 +100,14 @@ def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
     msg = _unpack(payload)
     if msg.get("id") != expected_sender:
         raise WireError(f"sender {msg.get('id')!r} does not match key of {expected_sender!r}")
-    step, stage = _get(msg, "step", int), _get(msg, "stage", int)
+    step, stage, x, v = msg.get("step"), msg.get("stage"), msg.get("x"), msg.get("v")
+    # Fast path: exact types as encode_stage writes them (the hot path of every agent).
+    if not (type(step) is int and type(stage) is int and type(x) is float
+            and type(v) is float):
+        step, stage = _get(msg, "step", int), _get(msg, "stage", int)
+        x, v = float(_get(msg, "x", (float, int))), float(_get(msg, "v", (float, int)))
     if step < 0 or not 0 <= stage < 4:
         raise WireError(f"bad tag ({step}, {stage})")
-    x, v = float(_get(msg, "x", (float, int))), float(_get(msg, "v", (float, int)))
     if not (math.isfinite(x) and math.isfinite(v)):
         raise WireError("non-finite stage value")
     return StageValue(step, stage, x, v)

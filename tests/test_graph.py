@@ -3,9 +3,18 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from agentd.graph import (Edge, Graph, adjacency, consensus_point, is_strongly_connected,
-                          laplacian, omega, unreachable_pairs)
+from agentd.graph import (
+    Edge,
+    Graph,
+    adjacency,
+    consensus_point,
+    is_strongly_connected,
+    laplacian,
+    omega,
+    unreachable_pairs,
+)
 from agentd.topology import load
+
 from conftest import FIRST, SECOND
 
 

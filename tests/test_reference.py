@@ -10,6 +10,7 @@ from agentd.control import nussbaum
 from agentd.graph import laplacian
 from agentd.reference import simulate
 from agentd.topology import load, with_overrides
+
 from conftest import FIRST, SECOND
 
 PHI1 = [lambda x: math.sin(x), lambda x: math.cos(x * x), lambda x: 0.5 * x * x + 1,

@@ -1,3 +1,4 @@
+import itertools
 import math
 
 from agentd import rk4
@@ -14,7 +15,7 @@ def solve(dt: float, t_end: float = 2.0) -> float:
 
 def test_rk4_is_fourth_order():
     errors = [solve(dt) for dt in (0.1, 0.05, 0.025, 0.0125)]
-    orders = [math.log2(a / b) for a, b in zip(errors, errors[1:], strict=False)]
+    orders = [math.log2(a / b) for a, b in itertools.pairwise(errors)]
     assert all(3.8 < p < 4.2 for p in orders), orders
 
 

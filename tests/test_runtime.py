@@ -17,11 +17,12 @@ import numpy as np
 import pytest
 
 from agentd import rrd, wire
+from agentd.launcher import free_loopback_endpoint
 from agentd.recording import signal_paths
 from agentd.reference import simulate
 from agentd.topology import load, with_overrides
-from agentd.launcher import free_loopback_endpoint
 from agentd.zconfig import NetworkOptions, open_session
+
 from conftest import FIRST, SECOND, agentd
 
 pytestmark = pytest.mark.process

@@ -7,6 +7,7 @@ import pytest
 
 from agentd import cli
 from agentd.topology import TopologyError, load
+
 from conftest import FIRST, SECOND, agentd, shipped
 
 BASE = shipped(FIRST)

@@ -1,4 +1,3 @@
-import asyncio
 import math
 from array import array
 
@@ -64,49 +63,58 @@ def test_keys_carry_the_run_id():
     assert wire.alive_key("r1", "3") != wire.alive_key("r2", "3")
 
 
-def run(coro):
-    return asyncio.run(coro)
+def scripted(messages: dict[str, list[bytes]]):
+    """A receive function that hands out each neighbour's payloads in order."""
+    queues = {j: list(m) for j, m in messages.items()}
+
+    def receive(j: str) -> bytes:
+        if not queues[j]:
+            raise AssertionError(f"mailbox blocked on {j} with nothing left to receive")
+        return queues[j].pop(0)
+    return receive, queues
 
 
 def test_mailbox_buffers_early_values_and_returns_them_in_neighbour_order():
-    async def scenario():
-        box = Mailbox(["b", "a"], max_lead_steps=2)
-        box.deliver("a", wire.encode_stage("a", 0, 1, 3.0, 0.0))   # early
-        box.deliver("a", wire.encode_stage("a", 0, 0, 1.0, 0.0))
-        box.deliver("b", wire.encode_stage("b", 0, 0, 2.0, 0.0))
-        first = await box.collect(0, 0, 1.0)
-        box.deliver("b", wire.encode_stage("b", 0, 1, 4.0, 0.0))
-        second = await box.collect(0, 1, 1.0)
-        return first, second, box.dropped
-    first, second, dropped = run(scenario())
-    assert first == ([2.0, 1.0], [0.0, 0.0])
-    assert second == ([4.0, 3.0], [0.0, 0.0])
-    assert dropped == 0
+    receive, _ = scripted({
+        "a": [wire.encode_stage("a", 0, 1, 3.0, 0.0), wire.encode_stage("a", 0, 0, 1.0, 0.0)],
+        "b": [wire.encode_stage("b", 0, 0, 2.0, 0.5), wire.encode_stage("b", 0, 1, 4.0, 0.0)],
+    })
+    box = Mailbox(["b", "a"], max_lead_steps=2, receive=receive)
+    assert box.collect(0, 0) == ([2.0, 1.0], [0.5, 0.0])     # a's stage 1 came early
+    assert box.collect(0, 1) == ([4.0, 3.0], [0.0, 0.0])
+    assert box.dropped == 0 and box.current == 2
 
 
 def test_mailbox_drops_and_counts_bad_messages():
-    async def scenario():
-        box = Mailbox(["a"], max_lead_steps=1)
-        for payload in BAD_STAGE:
-            box.deliver("a", payload.replace(b"\xa11", b"\xa1a"))
-        box.deliver("a", wire.encode_stage("a", 0, 0, 1.0, 0.0))
-        box.deliver("a", wire.encode_stage("a", 0, 0, 9.0, 0.0))   # duplicate
-        box.deliver("a", wire.encode_stage("a", 99, 0, 1.0, 0.0))  # too far ahead
-        got = await box.collect(0, 0, 1.0)
-        box.deliver("a", wire.encode_stage("a", 0, 0, 1.0, 0.0))   # stale
-        return got, box
-    got, box = run(scenario())
-    assert got == ([1.0], [0.0])
+    bad = [payload.replace(b"\xa11", b"\xa1a") for payload in BAD_STAGE]
+    receive, left = scripted({"a": [
+        *bad,
+        wire.encode_stage("a", 99, 0, 1.0, 0.0),              # too far ahead
+        wire.encode_stage("a", 0, 1, 5.0, 0.0),               # early
+        wire.encode_stage("a", 0, 1, 9.0, 0.0),               # duplicate of the early one
+        wire.encode_stage("a", 0, 0, 1.0, 0.0),
+        wire.encode_stage("a", 0, 0, 1.0, 0.0),               # stale once 0 is collected
+        wire.encode_stage("a", 0, 2, 7.0, 0.0),
+    ]})
+    box = Mailbox(["a"], max_lead_steps=1, receive=receive)
+    assert box.collect(0, 0) == ([1.0], [0.0])
+    assert box.collect(0, 1) == ([5.0], [0.0])
+    assert box.collect(0, 2) == ([7.0], [0.0])
+    assert not left["a"]
     assert box.dropped == len(BAD_STAGE) + 3
     assert box.drop_reasons["duplicate tag"] == 1
     assert box.drop_reasons["stale tag"] == 1
     assert box.drop_reasons["tag too far ahead"] == 1
+    assert box.drop_reasons["unsupported version 2"] == 1
 
 
-def test_mailbox_times_out_with_the_missing_neighbours_named():
-    async def scenario():
-        box = Mailbox(["a", "b"], max_lead_steps=1)
-        box.deliver("a", wire.encode_stage("a", 0, 0, 1.0, 0.0))
-        await box.collect(0, 0, 0.05)
-    with pytest.raises(NeighbourLost, match=r"\['b'\] for step 0 stage 0"):
-        run(scenario())
+def test_mailbox_abort_stops_a_blocked_collect():
+    box: Mailbox
+
+    def receive(j: str) -> bytes:
+        box.abort(NeighbourLost("in-neighbour 'b' left the run"))   # as the control plane
+        return b"agentd-wake"
+    box = Mailbox(["a", "b"], max_lead_steps=1, receive=receive)
+    with pytest.raises(NeighbourLost, match="'b' left"):
+        box.collect(0, 0)
+    assert box.dropped == 0                                   # the wake-up is not counted
