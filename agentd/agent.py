@@ -28,7 +28,7 @@ from dataclasses import dataclass
 import zenoh
 
 from agentd import wire
-from agentd.closed_loop import NonFiniteState, build_integrator
+from agentd.closed_loop import EXCHANGES, NonFiniteState, build_integrator
 from agentd.mailbox import Mailbox, NeighbourLost
 from agentd.presence import Presence
 from agentd.samples import SampleLog
@@ -160,18 +160,20 @@ class Agent:
         self.log.clear()
 
     def _lockstep(self) -> None:
-        """The exact-lockstep loop (lockstep thread): 4 exchanges per RK4 step, plus one
-        stage-0 exchange at t_end for the last sample's signals."""
+        """The lockstep loop (lockstep thread): 4 exchanges per RK4 step ("exact") or 1
+        ("hold"), plus one stage-0 exchange at t_end for the last sample's signals."""
         s = self.topo.settings
         integ, collect, me = self.integrator, self.mailbox.collect, self.id
         put, encode, log = self.stage_pub.put, wire.encode_stage, self.log
+        exchange = EXCHANGES[s.coupling]
         for n in range(s.n_steps + 1):
             self.step = n
             last = n == s.n_steps
             for stage in range(1 if last else 4):
-                x, v = integ.stage_output()
-                put(encode(me, n, stage, x, v))
-                nx, nv = collect(n, stage)
+                if exchange[stage]:
+                    x, v = integ.stage_output()
+                    put(encode(me, n, stage, x, v))
+                    nx, nv = collect(n, stage)
                 y_n = integ.y
                 signals = integ.advance(nx, nv, integrate=not last)
                 if stage == 0:

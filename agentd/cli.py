@@ -33,7 +33,8 @@ def _parser() -> argparse.ArgumentParser:
         g.add_argument("--dt", help="RK4 step [s]")
         g.add_argument("--t-end", dest="t_end", help="end time [s]")
         g.add_argument("--tolerance", help="consensus tolerance on max|x_i - omega^T xbar|")
-        g.add_argument("--coupling", help="exact (default)")
+        g.add_argument("--coupling", help="exact (default: exchange at every RK4 stage) or hold "
+                       "(exchange once per step, zero-order hold)")
         if net:
             z = sp.add_argument_group("Zenoh (default: 127.0.0.1 only, multicast off)")
             z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -60,6 +61,9 @@ def _parser() -> argparse.ArgumentParser:
     common(sp, net=False)
     sp.add_argument("--record", metavar="RRD", help="record the trajectory to this .rrd file")
     sp.add_argument("--json", metavar="FILE", help="write the summary and final states as JSON")
+    sp.add_argument("--solver", choices=["reference", "vectorised"], default="reference",
+                    help="reference: per-agent stage machines, bit-identical to a distributed "
+                         "run (default); vectorised: numpy over all agents, for large N")
 
     sp = sub.add_parser("check", help="validate a topology and print its graph facts")
     common(sp, net=False)
@@ -150,7 +154,13 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     topo = _topology(args)
     _output_path(args.record, "--record")
     _output_path(args.json, "--json")
-    traj = reference.simulate(topo)
+    if args.solver == "vectorised" and args.record:
+        raise InputError("--record: only the reference solver records every sample")
+    if args.solver == "vectorised":
+        from agentd import vectorised
+        traj = vectorised.simulate(topo)
+    else:
+        traj = reference.simulate(topo)
     finals = {i: (y[0], y[1] if topo.settings.order == 2 else 0.0)
               for i, y in traj.final_state.items()}
     summary = summarize(topo, finals)

@@ -17,6 +17,11 @@ from agentd.plant import SimulatedPlant
 from agentd.topology import AgentSpec
 from agentd.vec import weighted_disagreement
 
+# Which RK4 stages exchange neighbour values, per coupling mode. "exact": every stage (the
+# coupled ODE integrated exactly as one system); "hold": stage 0 only, neighbours' values held
+# constant within the step (zero-order hold, a digital controller sampling once per period).
+EXCHANGES = {"exact": (True, True, True, True), "hold": (True, False, False, False)}
+
 
 class NonFiniteState(ArithmeticError):
     pass

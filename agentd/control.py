@@ -20,9 +20,10 @@ from typing import NamedTuple
 from agentd.vec import dot
 
 
-def nussbaum(k: float) -> float:
-    """N(k) = k^2 cos k, the even smooth Nussbaum function of section 2.2."""
-    return k * k * math.cos(k)
+def nussbaum(k: float, cos: Callable = math.cos) -> float:
+    """N(k) = k^2 cos k, the even smooth Nussbaum function of section 2.2.
+    (`cos` is numpy.cos when the vectorised solver passes arrays.)"""
+    return k * k * cos(k)
 
 
 @dataclass(frozen=True)
@@ -54,12 +55,15 @@ class Signals(NamedTuple):
 
 
 def first_order_law(w: float, theta_hat: Sequence[float], zeta: float, x: float, xi: float,
-                    phi: Sequence[float], xbar: float, g: Gains
+                    phi: Sequence[float], xbar: float, g: Gains, cos: Callable = math.cos
                     ) -> tuple[list[float], Signals]:
-    """d/dt [w, theta_hat, zeta] and the signals for x_i' = b_i u_i + theta_i^T phi_i(x_i)."""
+    """d/dt [w, theta_hat, zeta] and the signals for x_i' = b_i u_i + theta_i^T phi_i(x_i).
+
+    Plain arithmetic only: every argument may also be a numpy array over many agents (the
+    vectorised solver), with theta_hat and phi sequences of such arrays."""
     z = x - xbar + g.rho * w                                   # (9)
     alpha = dot(theta_hat, phi) + g.rho * xi
-    n_zeta = nussbaum(zeta)
+    n_zeta = nussbaum(zeta, cos)
     u = n_zeta * (alpha + g.nu * z)                            # (21)
     d_theta = [g.gamma * p * z for p in phi]                   # (19)
     d_zeta = g.nu * z * z + z * alpha                          # (22)
@@ -67,14 +71,15 @@ def first_order_law(w: float, theta_hat: Sequence[float], zeta: float, x: float,
 
 
 def second_order_law(w: float, theta_hat: Sequence[float], zeta: float, x: float, v: float,
-                     xi: float, xi_v: float, phi: Sequence[float], xbar: float, g: Gains
-                     ) -> tuple[list[float], Signals]:
-    """d/dt [w, theta_hat, zeta] and the signals for x_i'' = b_i u_i + theta_i^T phi_i(x_i, v_i)."""
+                     xi: float, xi_v: float, phi: Sequence[float], xbar: float, g: Gains,
+                     cos: Callable = math.cos) -> tuple[list[float], Signals]:
+    """d/dt [w, theta_hat, zeta] and the signals for x_i'' = b_i u_i + theta_i^T phi_i(x_i, v_i).
+    Arrays allowed as in first_order_law."""
     z = x - xbar + g.rho * w                                   # (9)
     s = v + g.rho * xi + g.lam * z                             # (25)
     beta = (dot(theta_hat, phi) + g.lam * v + g.rho * xi_v
             + g.lam * g.rho * xi)
-    n_zeta = nussbaum(zeta)
+    n_zeta = nussbaum(zeta, cos)
     u = n_zeta * (beta + g.nu * s)                             # (31)
     d_theta = [g.gamma * p * s for p in phi]                   # (29)
     d_zeta = g.nu * s * s + s * beta                           # (32)

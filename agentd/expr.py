@@ -65,8 +65,24 @@ _BINARY: dict[type, Callable[[float, float], float]] = {
 }
 
 
-def compile_expression(text: str, variables: Sequence[str]) -> Evaluator:
-    """Compile `text` into f(values) where values[k] is the value of variables[k]."""
+def _numpy_tables() -> tuple[dict, dict]:
+    import numpy as np
+    funcs = {"sin": np.sin, "cos": np.cos, "tan": np.tan, "asin": np.arcsin,
+             "acos": np.arccos, "atan": np.arctan, "atan2": np.arctan2, "sinh": np.sinh,
+             "cosh": np.cosh, "tanh": np.tanh, "exp": np.exp, "log": np.log,
+             "log10": np.log10, "sqrt": np.sqrt, "abs": np.abs, "sign": np.sign}
+    binary = {ast.Add: np.add, ast.Sub: np.subtract, ast.Mult: np.multiply,
+              ast.Div: np.divide, ast.Pow: np.power}
+    return {k: (FUNCTIONS[k][0], f) for k, f in funcs.items()}, binary
+
+
+def compile_expression(text: str, variables: Sequence[str], backend: str = "math"
+                       ) -> Evaluator:
+    """Compile `text` into f(values) where values[k] is the value of variables[k].
+
+    backend "math": floats in, float out, domain errors give nan. backend "numpy": numpy
+    arrays in and out (the vectorised solver; call under numpy.errstate to silence domain
+    warnings). Both accept exactly the same whitelist."""
     if not isinstance(text, str):
         raise ExpressionError(f"expected a string, got {type(text).__name__}")
     if len(text) > MAX_LENGTH:
@@ -78,13 +94,14 @@ def compile_expression(text: str, variables: Sequence[str]) -> Evaluator:
     except (RecursionError, MemoryError, ValueError):
         raise ExpressionError("expression too deeply nested") from None
     slots = {name: k for k, name in enumerate(variables)}
+    tables = (FUNCTIONS, _BINARY) if backend == "math" else _numpy_tables()
     try:
-        return _build(tree.body, slots)
+        return _build(tree.body, slots, *tables)
     except RecursionError:
         raise ExpressionError("expression too deeply nested") from None
 
 
-def _build(node: ast.AST, slots: dict[str, int]) -> Evaluator:
+def _build(node: ast.AST, slots: dict[str, int], functions: dict, binary: dict) -> Evaluator:
     if isinstance(node, ast.Constant):
         value = node.value
         if isinstance(value, bool) or not isinstance(value, int | float):
@@ -101,13 +118,14 @@ def _build(node: ast.AST, slots: dict[str, int]) -> Evaluator:
         allowed = ", ".join([*slots, *CONSTANTS])
         raise ExpressionError(f"unknown name {node.id!r} (allowed: {allowed})")
     if isinstance(node, ast.UnaryOp) and isinstance(node.op, ast.USub | ast.UAdd):
-        inner = _build(node.operand, slots)
+        inner = _build(node.operand, slots, functions, binary)
         if isinstance(node.op, ast.USub):
             return lambda vals: -inner(vals)
         return inner
-    if isinstance(node, ast.BinOp) and type(node.op) in _BINARY:
-        op = _BINARY[type(node.op)]
-        left, right = _build(node.left, slots), _build(node.right, slots)
+    if isinstance(node, ast.BinOp) and type(node.op) in binary:
+        op = binary[type(node.op)]
+        left = _build(node.left, slots, functions, binary)
+        right = _build(node.right, slots, functions, binary)
         return lambda vals: op(left(vals), right(vals))
     if isinstance(node, ast.Call):
         if not isinstance(node.func, ast.Name) or node.func.id not in FUNCTIONS:
@@ -116,10 +134,10 @@ def _build(node: ast.AST, slots: dict[str, int]) -> Evaluator:
                 f"call of {name!r} is not allowed (allowed: {', '.join(FUNCTIONS)})")
         if node.keywords:
             raise ExpressionError(f"{node.func.id}() takes no keyword arguments")
-        arity, fn = FUNCTIONS[node.func.id]
+        arity, fn = functions[node.func.id]
         if len(node.args) != arity:
             raise ExpressionError(f"{node.func.id}() takes {arity} argument(s)")
-        args = [_build(a, slots) for a in node.args]
+        args = [_build(a, slots, functions, binary) for a in node.args]
         if arity == 1:
             (a0,) = args
             return lambda vals: fn(a0(vals))
@@ -127,7 +145,8 @@ def _build(node: ast.AST, slots: dict[str, int]) -> Evaluator:
     raise ExpressionError(f"{type(node).__name__} is not allowed: {ast.unparse(node)!r}")
 
 
-def compile_vector(texts: Sequence[str], variables: Sequence[str]) -> Callable[..., list[float]]:
+def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str = "math"
+                   ) -> Callable[..., list[float]]:
     """phi(values) -> [phi_1, ..., phi_l] from one expression per component."""
-    parts = [compile_expression(t, variables) for t in texts]
+    parts = [compile_expression(t, variables, backend) for t in texts]
     return lambda vals: [p(vals) for p in parts]

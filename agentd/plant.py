@@ -22,6 +22,15 @@ class PlantParams:
     phi: Callable[[Sequence[float]], list[float]]
 
 
+def plant_derivative(order: int, b: float, theta: Sequence[float], phi: Sequence[float],
+                     state: Sequence[float], u: float) -> list[float]:
+    """Right-hand side of (5) or (6); floats or numpy arrays over many agents."""
+    drift = b * u + dot(theta, phi)
+    if order == 1:
+        return [drift]
+    return [state[1], drift]
+
+
 class SimulatedPlant:
     """x' = b u + theta^T phi(x)                  (5)
     x' = v,  v' = b u + theta^T phi(x, v)       (6)"""
@@ -36,7 +45,4 @@ class SimulatedPlant:
 
     def derivative(self, state: Sequence[float], u: float) -> list[float]:
         p = self._p
-        drift = p.b * u + dot(p.theta, p.phi(state))
-        if p.order == 1:
-            return [drift]
-        return [state[1], drift]
+        return plant_derivative(p.order, p.b, p.theta, p.phi(state), state, u)

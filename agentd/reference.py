@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-from agentd.closed_loop import build_integrator
+from agentd.closed_loop import EXCHANGES, build_integrator
 from agentd.samples import SampleLog
 from agentd.topology import Topology
 
@@ -28,13 +28,17 @@ def simulate(topo: Topology) -> Trajectory:
              for a in topo.agents}
     logs = {a.id: SampleLog(s.order, a.controller.n_params) for a in topo.agents}
     ids = [a.id for a in topo.agents]
+    exchange = EXCHANGES[s.coupling]
+    held: dict[str, tuple[list[float], list[float]]] = {}
     for n in range(s.n_steps + 1):
         last = n == s.n_steps
         for stage in range(1 if last else 4):
-            out = {i: integ[i].stage_output() for i in ids}
+            if exchange[stage]:
+                out = {i: integ[i].stage_output() for i in ids}
+                held = {i: ([out[j][0] for j, _ in neighbours[i]],
+                            [out[j][1] for j, _ in neighbours[i]]) for i in ids}
             for i in ids:
-                nx = [out[j][0] for j, _ in neighbours[i]]
-                nv = [out[j][1] for j, _ in neighbours[i]]
+                nx, nv = held[i]
                 y_n = integ[i].y
                 sig = integ[i].advance(nx, nv, integrate=not last)
                 if stage == 0:

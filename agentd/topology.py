@@ -19,7 +19,7 @@ from agentd.graph import Edge, Graph, consensus_point, unreachable_pairs
 from agentd.plant import PlantParams
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-COUPLINGS = ("exact",)
+COUPLINGS = ("exact", "hold")
 GAIN_FIELDS = {"rho": "rho", "nu": "nu", "gamma": "gamma", "lambda": "lam"}
 
 

@@ -11,6 +11,8 @@ from pathlib import Path
 
 import pytest
 
+from agentd.generate import to_toml
+
 ROOT = Path(__file__).resolve().parent.parent
 FIRST = ROOT / "topologies" / "psillakis-first-order.toml"
 SECOND = ROOT / "topologies" / "psillakis-second-order.toml"
@@ -25,41 +27,6 @@ def pytest_configure(config: pytest.Config) -> None:
 def shipped(path: Path) -> dict:
     with open(path, "rb") as fh:
         return tomllib.load(fh)
-
-
-def to_toml(data: dict) -> str:
-    """A tiny TOML writer for the shapes topology files use (tables, arrays of tables)."""
-
-    def value(v: object) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, float):
-            return repr(v) if v == v and abs(v) != float("inf") else \
-                ("nan" if v != v else ("inf" if v > 0 else "-inf"))
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
-        raise TypeError(type(v))
-
-    lines: list[str] = []
-    for k, v in data.items():
-        if not isinstance(v, dict | list) or (isinstance(v, list) and not
-                                               all(isinstance(x, dict) for x in v)) or v == []:
-            lines.append(f"{k} = {value(v)}")
-    for k, v in data.items():
-        if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-            for item in v:
-                lines.append(f"[[{k}]]")
-                lines += [f"{kk} = {value(vv)}" for kk, vv in item.items()]
-    return "\n".join(lines) + "\n"
 
 
 @pytest.fixture

@@ -76,12 +76,14 @@ def test_paper_case_reaches_the_predicted_consensus_point(path, tmp_path):
 
 
 @pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])
-def test_distributed_run_equals_the_centralised_solver(path, tmp_path):
+@pytest.mark.parametrize("coupling", ["exact", "hold"])
+def test_distributed_run_equals_the_centralised_solver(path, coupling, tmp_path):
     t_end = "4"
-    topo = with_overrides(load(path), t_end=float(t_end))
+    topo = with_overrides(load(path), t_end=float(t_end), coupling=coupling)
     reference = simulate(topo)
     rec = tmp_path / "short.rrd"
-    result, data = launch(path, tmp_path, "--t-end", t_end, "--record", rec)
+    result, data = launch(path, tmp_path, "--t-end", t_end, "--record", rec,
+                          "--coupling", coupling)
     assert result.returncode == 1, result.stderr            # too short to reach consensus
     assert "consensus NOT reached" in result.stdout
     for a in topo.agents:
