@@ -244,17 +244,18 @@ class Agent:
         self._open(loop)
         try:
             await self._start_barrier()
-            t_start = time.perf_counter()
+            t_start, cpu_start = time.perf_counter(), time.process_time()
             emit("started", id=self.id, barrier_s=t_start - t0)
             await self._integrate()
             t_run = time.perf_counter() - t_start
+            run_cpu = time.process_time() - cpu_start
             released = await self._finish()
             if not released:
                 print(f"agent {self.id}: end not confirmed within {self.opts.end_timeout:g} s "
                       "(out-neighbours not done or observer did not confirm)", file=sys.stderr)
             emit("result", id=self.id, state=self.integrator.y, steps=self.integrator.step,
                  dropped=self.mailbox.dropped, drop_reasons=self.mailbox.drop_reasons,
-                 run_s=t_run, cpu_s=time.process_time() - cpu0,
+                 run_s=t_run, run_cpu_s=run_cpu, cpu_s=time.process_time() - cpu0,
                  rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
             return EXIT_OK if released else EXIT_END_TIMEOUT
         except StartTimeout as exc:

@@ -84,6 +84,7 @@ class Launcher:
             if event.get("event") == "progress":
                 child.step = event["step"]
             else:
+                event["launcher_s"] = time.perf_counter() - self.t0   # when it arrived
                 child.events.append(event)
 
     async def _relay_stderr(self, child: Child) -> None:
@@ -142,7 +143,7 @@ class Launcher:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._interrupt)
-        t0 = time.perf_counter()
+        t0 = self.t0 = time.perf_counter()
         hub_listen = self.net.listen or (free_loopback_endpoint(),)
         hub = open_session(NetworkOptions(self.net.connect, hub_listen, self.net.config_file))
         self.child_net = NetworkOptions(tuple(_connectable(e) for e in hub_listen)
@@ -182,6 +183,12 @@ class Launcher:
                     out[e.get("id", "observer")] = e
         return out
 
+    def _startup_s(self) -> float | None:
+        """Seconds from launch until the last agent passed its start barrier."""
+        times = [e["launcher_s"] for c in self.children for e in c.events
+                 if e.get("event") == "started"]
+        return max(times) if times else None
+
     def _report(self, wall: float) -> int:
         results = self._results()
         ids = [a.id for a in self.topo.agents]
@@ -207,6 +214,7 @@ class Launcher:
             with open(self.opts.json_path, "w") as fh:
                 json.dump({"summary": summary, "wall_s": wall, "run_id": self.opts.run_id,
                            "launcher_cpu_s": time.process_time(),
+                           "startup_s": self._startup_s(),
                            "agents": {i: results[i] for i in ids}, "observer": observer},
                           fh, indent=1)
         return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED

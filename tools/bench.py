@@ -1,0 +1,301 @@
+"""agentd benchmarks, measured against a floor measured in the same run.
+
+    python tools/bench.py            # about 6 minutes on a 2-core machine
+    python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
+    python tools/bench.py --full     # adds the paper's cases end to end, 3 repetitions each
+
+Writes BENCHMARKS.md (tables; the prose sections below the marker line are kept) and
+bench.json. Every figure is the median of the repetitions, with min and max.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+from collections.abc import Callable
+from pathlib import Path
+
+from agentd import reference, rrd, vectorised
+from agentd.generate import random_strongly_connected, ring_with_chords, to_toml
+from agentd.recording import signal_paths
+from agentd.topology import load, parse, with_overrides
+
+ROOT = Path(__file__).resolve().parent.parent
+FLOOR = ROOT / "tools" / "floor.py"
+PAPER = {1: ROOT / "topologies" / "psillakis-first-order.toml",
+         2: ROOT / "topologies" / "psillakis-second-order.toml"}
+MARKER = "<!-- generated tables end; text below is kept by tools/bench.py -->"
+
+
+def stats(values: list[float]) -> dict:
+    return {"median": statistics.median(values), "min": min(values), "max": max(values),
+            "n": len(values)}
+
+
+def fmt(s: dict, digits: int = 3) -> str:
+    if s["n"] == 1:
+        return f"{s['median']:.{digits}g} (1 rep)"
+    return f"{s['median']:.{digits}g} [{s['min']:.{digits}g}, {s['max']:.{digits}g}]"
+
+
+def repeat(reps: int, fn: Callable[[], dict]) -> list[dict]:
+    return [fn() for _ in range(reps)]
+
+
+# --- 1. the floor ---------------------------------------------------------------------
+
+def floor(n: int, rounds: int) -> dict:
+    out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
+                          str(rounds)], capture_output=True, text=True, check=True, timeout=900)
+    return json.loads(out.stdout)
+
+
+# --- 2. agentd through the launcher ---------------------------------------------------
+
+def launch(path: Path, *args: str) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run.json"
+        t0 = time.perf_counter()
+        proc = subprocess.run([sys.executable, "-m", "agentd", "launch", str(path), "--quiet",
+                               "--json", str(out), "--start-timeout", "120", *args],
+                              capture_output=True, text=True, timeout=1800)
+        wall = time.perf_counter() - t0
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(f"launch {path} {args} failed ({proc.returncode}):\n"
+                               f"{proc.stderr[-2000:]}")
+        data = json.loads(out.read_text())
+    agents = data["agents"].values()
+    steps = data["summary"]["steps"]
+    n = len(data["agents"])
+    run_s = max(a["run_s"] for a in agents)
+    coupling_stages = 4 if "hold" not in args else 1
+    stages = steps * coupling_stages + 1
+    return {"wall_s": wall, "run_s": run_s, "steps_per_s": steps / run_s,
+            "agent_steps_per_s": n * steps / run_s,
+            "agent_stages_per_s": n * stages / run_s,
+            "cpu_us_per_agent_stage": 1e6 * sum(a["run_cpu_s"] for a in agents) / (n * stages),
+            "rss_mb": max(a["rss_mb"] for a in agents), "startup_s": data["startup_s"],
+            "reached": data["summary"]["reached"], "observer": data.get("observer"),
+            "final": {i: a["state"] for i, a in data["agents"].items()}}
+
+
+def write_topology(tmp: Path, data: dict) -> Path:
+    path = tmp / f"{data['name']}.toml"
+    path.write_text(to_toml(data))
+    return path
+
+
+# --- 3. the observer ------------------------------------------------------------------
+
+def observer_run(path: Path, tmp: Path) -> dict:
+    rec = tmp / "observer.rrd"
+    r = launch(path, "--record", str(rec))
+    topo = load(path)
+    recording = rrd.read(str(rec))
+    expected = sum(len(signal_paths(topo, a.id)) for a in topo.agents) * \
+        (topo.settings.n_steps + 1)
+    recorded = sum(len(recording.steps(p)) for a in topo.agents
+                   for p in signal_paths(topo, a.id))
+    obs = r["observer"]
+    r.update(scalars=obs["scalars"], observer_wall_s=obs["wall_s"],
+             scalars_per_s=obs["scalars"] / r["run_s"], expected=expected, recorded=recorded)
+    return r
+
+
+# --- 4. centralised solvers -----------------------------------------------------------
+
+def centralised(topo, solver) -> dict:
+    t0 = time.perf_counter()
+    solver.simulate(topo)
+    wall = time.perf_counter() - t0
+    return {"wall_s": wall, "agent_steps_per_s": len(topo.agents) * topo.settings.n_steps / wall}
+
+
+# --- the run --------------------------------------------------------------------------
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--full", action="store_true")
+    p.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
+    p.add_argument("--json", default=str(ROOT / "bench.json"))
+    a = p.parse_args()
+    reps = 1 if a.quick else 3
+    subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"],
+                   capture_output=True, check=False)
+    t_begin = time.perf_counter()
+    results: dict = {"machine": {"python": platform.python_version(),
+                                 "cpus": _cpus(), "platform": platform.platform()},
+                     "quick": a.quick, "reps": reps}
+    sizes = [4, 16] if a.quick else [4, 16, 64]
+    steps_for = {4: 500 if a.quick else 2000, 16: 100 if a.quick else 300, 64: 100}
+    rounds_for = {n: 4 * steps_for[n] for n in sizes}
+
+    log("floor")
+    results["floor"] = {n: [floor(n, rounds_for[n]) for _ in range(reps)] for n in sizes}
+
+    with tempfile.TemporaryDirectory() as tmpdir:
+        tmp = Path(tmpdir)
+        log("agentd lockstep")
+        configs = []
+        for order in (1, 2):
+            for coupling in ("exact", "hold"):
+                configs.append(("paper", 4, order, coupling, PAPER[order]))
+        for n in sizes[1:]:
+            t_end = steps_for[n] * 0.01
+            variants = [("ring+chords", 1, "exact"), ("random", 1, "exact"),
+                        ("ring+chords", 1, "hold"), ("ring+chords", 2, "exact")]
+            if n == 64 and not a.full:
+                variants = variants[:3]
+            for shape, order, coupling in variants:
+                make = ring_with_chords if shape == "ring+chords" else random_strongly_connected
+                data = make(n, order=order, t_end=t_end, seed=n)
+                configs.append((shape, n, order, coupling, write_topology(tmp, data)))
+        runs = []
+        for shape, n, order, coupling, path in configs:
+            extra = ["--coupling", coupling]
+            if shape == "paper":
+                extra += ["--t-end", str(steps_for[4] * 0.01)]
+            log(f"  {shape} N={n} order {order} {coupling}")
+            runs.append({"shape": shape, "agents": n, "order": order, "coupling": coupling,
+                         "reps": repeat(reps, lambda p=path, e=extra: launch(p, *e))})
+        results["lockstep"] = runs
+
+        log("observer")
+        n_obs = 16
+        obs_path = write_topology(tmp, ring_with_chords(n_obs, t_end=(300 if not a.quick
+                                                                      else 100) * 0.01))
+        results["observer"] = {
+            "agents": n_obs,
+            "without": repeat(reps, lambda: launch(obs_path)),
+            "with": repeat(reps, lambda: observer_run(obs_path, tmp))}
+
+        log("centralised")
+        cen = []
+        paper = with_overrides(load(PAPER[1]), t_end=20.0)
+        cen.append({"solver": "reference", "agents": 4,
+                    "reps": repeat(reps, lambda: centralised(paper, reference))})
+        cen.append({"solver": "vectorised", "agents": 4,
+                    "reps": repeat(reps, lambda: centralised(paper, vectorised))})
+        for n, t_end in ((1000, 10.0), (10000, 2.0 if a.quick else 10.0)):
+            topo = parse(random_strongly_connected(n, order=1, degree=3, t_end=t_end, seed=1))
+            cen.append({"solver": "vectorised", "agents": n,
+                        "reps": repeat(reps, lambda t=topo: centralised(t, vectorised))})
+        results["centralised"] = cen
+
+        if a.full:
+            log("paper cases end to end, recorded")
+            results["paper"] = []
+            for order in (1, 2):
+                rec = tmp / f"paper{order}.rrd"
+                results["paper"].append({"order": order, "reps": repeat(
+                    reps, lambda o=order, r=rec: launch(PAPER[o], "--record", str(r)))})
+
+    results["bench_wall_s"] = time.perf_counter() - t_begin
+    Path(a.json).write_text(json.dumps(results, indent=1, default=str))
+    write_markdown(results, Path(a.out))
+    log(f"done in {results['bench_wall_s']:.0f} s: {a.out}, {a.json}")
+
+
+def _cpus() -> int:
+    import os
+    return len(os.sched_getaffinity(0))
+
+
+def log(text: str) -> None:
+    print(text, file=sys.stderr, flush=True)
+
+
+def write_markdown(r: dict, path: Path) -> None:
+    m = r["machine"]
+    lines = ["# Benchmarks", "",
+             f"Generated by `python tools/bench.py{' --quick' if r['quick'] else ''}` on "
+             f"{time.strftime('%Y-%m-%d')}: {m['cpus']} CPUs, Python {m['python']}, "
+             f"{m['platform']}; {r['reps']} repetition(s) per figure, shown as "
+             f"median [min, max]; harness wall time {r['bench_wall_s']:.0f} s.", ""]
+
+    lines += ["## 1. The floor (ring of N Zenoh processes, lockstep, no mathematics)", "",
+              "| N | rounds | agent-stages/s | CPU us per agent-stage | RSS MB |",
+              "|---|---|---|---|---|"]
+    floor_rate = {}
+    for n, reps in r["floor"].items():
+        rate = stats([x["agent_stages_per_s"] for x in reps])
+        floor_rate[int(n)] = rate["median"]
+        lines.append(f"| {n} | {reps[0]['rounds']} | {fmt(rate)} | "
+                     f"{fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} | "
+                     f"{fmt(stats([x['rss_mb'] for x in reps]))} |")
+
+    lines += ["", "## 2. agentd lockstep through the launcher", "",
+              "Ratio: agentd's agent-stage exchanges per second over the floor's at the same "
+              "N (for `hold`, one exchange per step). Steps/s are RK4 steps of the whole "
+              "system per second of run time (after the start barrier).", "",
+              "| graph | N | order | coupling | steps/s | agent-steps/s | agent-stages/s | "
+              "ratio to floor | CPU us per agent-stage | RSS MB per agent |",
+              "|---|---|---|---|---|---|---|---|---|---|"]
+    for run in r["lockstep"]:
+        reps = run["reps"]
+        stage_rate = stats([x["agent_stages_per_s"] for x in reps])
+        ratio = stats([x["agent_stages_per_s"] / floor_rate[run["agents"]] for x in reps])
+        lines.append(
+            f"| {run['shape']} | {run['agents']} | {run['order']} | {run['coupling']} | "
+            f"{fmt(stats([x['steps_per_s'] for x in reps]))} | "
+            f"{fmt(stats([x['agent_steps_per_s'] for x in reps]))} | {fmt(stage_rate)} | "
+            f"{fmt(ratio, 2)} | {fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} | "
+            f"{fmt(stats([x['rss_mb'] for x in reps]))} |")
+
+    lines += ["", "### Start-up: launch to the last agent past its start barrier", "",
+              "| N | seconds |", "|---|---|"]
+    for n in sorted({run["agents"] for run in r["lockstep"]}):
+        times = [x["startup_s"] for run in r["lockstep"] if run["agents"] == n
+                 for x in run["reps"]]
+        lines.append(f"| {n} | {fmt(stats(times))} |")
+
+    lines += ["", "### hold vs exact: deviation of x at t_end (paper graph, same run length)",
+              "", "| order | max_i abs(x_hold - x_exact) |", "|---|---|"]
+    for order in (1, 2):
+        ex = next(x for x in r["lockstep"] if x["shape"] == "paper" and x["order"] == order
+                  and x["coupling"] == "exact")["reps"][0]["final"]
+        ho = next(x for x in r["lockstep"] if x["shape"] == "paper" and x["order"] == order
+                  and x["coupling"] == "hold")["reps"][0]["final"]
+        lines.append(f"| {order} | {max(abs(ex[i][0] - ho[i][0]) for i in ex):.3e} |")
+
+    o = r["observer"]
+    without = stats([x["run_s"] for x in o["without"]])
+    with_ = stats([x["run_s"] for x in o["with"]])
+    lost = [x["expected"] - x["recorded"] for x in o["with"]]
+    lines += ["", f"## 3. The observer ({o['agents']} agents, ring with chords, exact)", "",
+              "| run time without observer s | with observer s | slowdown | "
+              "scalars recorded per s | scalars expected per run | lost |",
+              "|---|---|---|---|---|---|",
+              f"| {fmt(without)} | {fmt(with_)} | "
+              f"{with_['median'] / without['median'] - 1:+.1%} | "
+              f"{fmt(stats([x['scalars_per_s'] for x in o['with']]))} | "
+              f"{o['with'][0]['expected']} | {max(lost)} |"]
+
+    lines += ["", "## 4. Centralised solvers (one process, no Zenoh)", "",
+              "| solver | N | agent-steps/s |", "|---|---|---|"]
+    for c in r["centralised"]:
+        lines.append(f"| {c['solver']} | {c['agents']} | "
+                     f"{fmt(stats([x['agent_steps_per_s'] for x in c['reps']]))} |")
+
+    if "paper" in r:
+        lines += ["", "## 5. The paper's cases end to end (launcher, exact, recorded)", "",
+                  "| case | wall s (launch to exit) | consensus reached |", "|---|---|---|"]
+        for c in r["paper"]:
+            lines.append(f"| {c['order']} | {fmt(stats([x['wall_s'] for x in c['reps']]))} | "
+                         f"{all(x['reached'] for x in c['reps'])} |")
+
+    kept = ""
+    if path.exists() and MARKER in path.read_text():
+        kept = path.read_text().split(MARKER, 1)[1]
+    path.write_text("\n".join(lines) + "\n\n" + MARKER + kept)
+
+
+if __name__ == "__main__":
+    main()
