@@ -43,6 +43,12 @@ def _parser() -> argparse.ArgumentParser:
                            help="endpoint to listen on (repeatable)")
             z.add_argument("--zenoh-config", metavar="FILE",
                            help="a Zenoh JSON5 config file used instead of agentd's defaults")
+            z.add_argument("--multicast", action="store_true",
+                           help="discover other hosts by multicast scouting (opt-in, LAN)")
+            z.add_argument("--no-gossip", dest="gossip", action="store_false",
+                           help=argparse.SUPPRESS)
+            z.add_argument("--zenoh-mode", choices=["peer", "client", "router"],
+                           default="peer", help=argparse.SUPPRESS)
 
     def child(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--run-id", required=True)
@@ -56,6 +62,11 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--start-timeout", type=float, default=30.0,
                     help="seconds to wait for every process to be present (default 30)")
     sp.add_argument("--quiet", action="store_true", help="no progress lines")
+    sp.add_argument("--agents", metavar="IDS",
+                    help="start only these agents here, comma-separated ('none' for none): "
+                         "the rest of the run is on other hosts (needs --run-id)")
+    sp.add_argument("--expect-observer", action="store_true",
+                    help="the run is recorded on another host: wait for its observer")
 
     sp = sub.add_parser("simulate", help="centralised reference solver, one process, no Zenoh")
     common(sp, net=False)
@@ -111,7 +122,8 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
 def _network(args: argparse.Namespace) -> NetworkOptions:
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise InputError(f"{args.zenoh_config}: --zenoh-config: file not found")
-    net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config)
+    net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config,
+                         multicast=args.multicast, gossip=args.gossip, mode=args.zenoh_mode)
     try:
         build(net)
     except ZenohConfigError as exc:
@@ -135,14 +147,34 @@ def _run_id(value: str | None) -> str | None:
     return value
 
 
+def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] | None:
+    if args.agents is None:
+        return None
+    if args.agents.strip() in ("", "none"):
+        return ()
+    ids = tuple(a.strip() for a in args.agents.split(","))
+    unknown = [a for a in ids if a not in topo.graph.ids]
+    if unknown:
+        raise InputError(f"{args.topology}: --agents: no agent {', '.join(map(repr, unknown))} "
+                         f"in the file (ids: {', '.join(topo.graph.ids)})")
+    return ids
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd import launcher
     topo = _topology(args)
     net = _network(args)
     _output_path(args.record, "--record")
     _output_path(args.json, "--json")
+    agents = _agent_subset(args, topo)
+    if (agents is not None or args.expect_observer) and not args.run_id:
+        raise InputError("--agents/--expect-observer: a run split across hosts needs the "
+                         "same --run-id on every host")
+    if args.expect_observer and args.record:
+        raise InputError("--expect-observer: not with --record (the observer is here)")
     opts = launcher.LaunchOptions(run_id=_run_id(args.run_id) or launcher.new_run_id(),
                                   record=args.record, child_args=_child_args(args),
+                                  agents=agents, expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet)
     return launcher.main(topo, opts, net)

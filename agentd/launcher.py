@@ -1,9 +1,15 @@
-"""The launcher: one OS process per agent plus an observer, on one machine.
+"""The launcher: one OS process per agent plus an observer, on one machine, or the part of
+a run that lives on one host of a LAN.
 
-It opens a Zenoh session listening on 127.0.0.1 (the rendezvous every child connects to;
-gossip then lets the children find each other), starts the children in their own process
-groups, relays their progress, stops all of them when one fails or on Ctrl-C, and prints the
-summary. Children report JSON lines on stdout; their stderr is shown prefixed.
+It opens a Zenoh "hub" session listening on a free 127.0.0.1 port, the rendezvous every
+child connects to, starts the children in their own process groups, relays their progress,
+stops all of them when one fails or on Ctrl-C, and prints the summary. Children report JSON
+lines on stdout; their stderr is shown prefixed.
+
+Single machine (default): children are peers that find each other through the hub by
+gossip and exchange directly. LAN (any of --listen, --connect, --multicast, --zenoh-config):
+the hub is a Zenoh router that also listens/connects/scouts as asked, and the children talk
+only to their local hub (gossip off), so hosts are joined by hub-to-hub links only.
 """
 
 from __future__ import annotations
@@ -16,7 +22,7 @@ import signal
 import socket
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 from agentd.summary import format_table, summarize
 from agentd.topology import Topology
@@ -41,7 +47,8 @@ class LaunchOptions:
     run_id: str
     record: str | None                    # .rrd path, or None for no observer
     child_args: tuple[str, ...] = ()      # overrides passed through to every child
-    agents: tuple[str, ...] = ()          # subset to start here (empty: all)
+    agents: tuple[str, ...] | None = None  # subset to start here (None: all; () : none)
+    expect_observer: bool = False          # the run is recorded on another host
     start_timeout: float = 30.0
     json_path: str | None = None
     quiet: bool = False
@@ -144,20 +151,25 @@ class Launcher:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._interrupt)
         t0 = self.t0 = time.perf_counter()
-        hub_listen = self.net.listen or (free_loopback_endpoint(),)
-        hub = open_session(NetworkOptions(self.net.connect, hub_listen, self.net.config_file))
-        self.child_net = NetworkOptions(tuple(_connectable(e) for e in hub_listen)
-                                        + self.net.connect, (), self.net.config_file)
+        local = free_loopback_endpoint()
+        if self.net.is_lan:
+            hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
+            self.child_net = NetworkOptions(connect=(local,), mode="client")
+        else:
+            hub_net = NetworkOptions(listen=(local,))
+            self.child_net = NetworkOptions(connect=(local,))
+        hub = open_session(hub_net)
         watchers: list[asyncio.Task] = []
         progress = asyncio.create_task(self._progress(t0))
         try:
             if self.opts.record:
                 await self._spawn("observer", self._command("observer", "--out",
                                                              self.opts.record))
-            for a in self.opts.agents or [a.id for a in self.topo.agents]:
+            observed = bool(self.opts.record) or self.opts.expect_observer
+            for a in self._local_agents():
                 await self._spawn(f"agent {a}",
                                   self._command("agent", "--id", a,
-                                                *(["--record"] if self.opts.record else [])))
+                                                *(["--record"] if observed else [])))
             watchers = [asyncio.create_task(self._watch(c)) for c in self.children]
             all_done = asyncio.ensure_future(asyncio.gather(*watchers))
             stop = asyncio.ensure_future(self._stop.wait())
@@ -175,6 +187,23 @@ class Launcher:
             print(file=sys.stderr)
         return self._report(time.perf_counter() - t0)
 
+    def _where_we_looked(self) -> str:
+        n = self.net
+        looked = [f"listening on {', '.join(n.listen)}" if n.listen else "",
+                  f"connecting to {', '.join(n.connect)}" if n.connect else "",
+                  "multicast scouting on" if n.multicast else "",
+                  f"Zenoh config {n.config_file}" if n.config_file else ""]
+        looked = [x for x in looked if x] or ["127.0.0.1 only (no LAN options given)"]
+        return (f"launcher: the start barrier timed out. This host's hub was "
+                f"{'; '.join(looked)}. Every host must run `agentd launch` with "
+                f"--run-id {self.opts.run_id} and reach another host's --listen endpoint "
+                "(see README, Running on a LAN).")
+
+    def _local_agents(self) -> list[str]:
+        if self.opts.agents is None:
+            return [a.id for a in self.topo.agents]
+        return list(self.opts.agents)
+
     def _results(self) -> dict[str, dict]:
         out = {}
         for c in self.children:
@@ -191,23 +220,43 @@ class Launcher:
 
     def _report(self, wall: float) -> int:
         results = self._results()
-        ids = [a.id for a in self.topo.agents]
+        local = self._local_agents()
         if self.interrupted:
             return EXIT_INTERRUPTED
-        if self.failed or any(i not in results for i in ids):
+        if self.failed or any(i not in results for i in local):
             names = ", ".join(f"{n} (exit {c})" for n, c in self.failed) or "unknown"
             self._say(f"launcher: run failed: {names}")
+            if any(c == 3 for _, c in self.failed):
+                self._say(self._where_we_looked())
             return EXIT_CHILD_FAILED
-        finals = {i: (results[i]["state"][0],
-                      results[i]["state"][1] if self.topo.settings.order == 2 else 0.0)
-                  for i in ids}
-        summary = summarize(self.topo, finals)
-        extra = {i: {"dropped": results[i]["dropped"], "cpu_s": f"{results[i]['cpu_s']:.2f}",
-                     "rss_MB": f"{results[i]['rss_mb']:.0f}"} for i in ids}
-        print(format_table(summary, extra))
-        print(f"wall time {wall:.2f} s for {len(ids)} agent processes, run id "
-              f"{self.opts.run_id}")
         observer = results.get("observer")
+        order2 = self.topo.settings.order == 2
+        finals: dict[str, tuple[float, float]] = {}
+        for a in self.topo.agents:
+            if a.id in results:
+                state = results[a.id]["state"]
+                finals[a.id] = (state[0], state[1] if order2 else 0.0)
+            elif observer and observer["agents"][a.id]["final"]:
+                final = observer["agents"][a.id]["final"]   # a remote agent, as recorded
+                finals[a.id] = (final["x"], final["v"])
+        extra = {i: {"host": "here", "dropped": results[i]["dropped"],
+                     "cpu_s": f"{results[i]['cpu_s']:.2f}",
+                     "rss_MB": f"{results[i]['rss_mb']:.0f}"} for i in local}
+        extra.update({i: {"host": "remote"} for i in finals if i not in local})
+        summary = None
+        if len(finals) == len(self.topo.agents):
+            summary = summarize(self.topo, finals)
+            if self.opts.agents is None:
+                extra = {i: {k: v for k, v in e.items() if k != "host"}
+                         for i, e in extra.items()}
+            print(format_table(summary, extra))
+        else:
+            print(f"{self.topo.name}: this host ran agents {', '.join(local) or 'none'}; "
+                  "the summary is printed on the host that records")
+            for i in local:
+                print(f"  agent {i}: final state {results[i]['state'][:2]}")
+        print(f"wall time {wall:.2f} s for {len(local)} agent processes, run id "
+              f"{self.opts.run_id}")
         if observer:
             print(f"recorded {observer['scalars']} scalars to {observer['path']}")
         if self.opts.json_path:
@@ -215,15 +264,12 @@ class Launcher:
                 json.dump({"summary": summary, "wall_s": wall, "run_id": self.opts.run_id,
                            "launcher_cpu_s": time.process_time(),
                            "startup_s": self._startup_s(),
-                           "agents": {i: results[i] for i in ids}, "observer": observer},
+                           "finals": finals,
+                           "agents": {i: results[i] for i in local}, "observer": observer},
                           fh, indent=1)
+        if summary is None:
+            return EXIT_REACHED
         return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED
-
-
-def _connectable(listen_endpoint: str) -> str:
-    """The endpoint a local child connects to for a listen endpoint of the launcher."""
-    return (listen_endpoint.replace("0.0.0.0", "127.0.0.1")
-            .replace("[::]", "[::1]"))
 
 
 def _signal_group(pid: int, sig: int) -> None:

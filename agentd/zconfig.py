@@ -1,6 +1,7 @@
 """Zenoh session configuration. Safe by default: peer mode, listen on 127.0.0.1 only,
 multicast scouting off; peers find each other through an explicit rendezvous endpoint (the
-launcher's) and gossip. A user's JSON5 file replaces the defaults (LAN use is opt-in).
+launcher's) and gossip. LAN use is opt-in: other listen endpoints, explicit peers to connect
+to, multicast scouting, or a user's own JSON5 file (which replaces agentd's defaults).
 """
 
 from __future__ import annotations
@@ -17,11 +18,23 @@ class ZenohConfigError(ValueError):
     pass
 
 
+MULTICAST_GROUP = "224.0.0.224:7446"   # Zenoh's default scouting group
+
+
 @dataclass(frozen=True)
 class NetworkOptions:
     connect: tuple[str, ...] = ()        # rendezvous endpoints to connect to
     listen: tuple[str, ...] = ()         # empty: 127.0.0.1 on a free port (or the file's own)
     config_file: str | None = None       # user JSON5; agentd then sets only endpoints given
+    multicast: bool = False              # multicast scouting (opt-in, LAN only)
+    mode: str = "peer"                   # "router": a hub on a LAN; "client": its children
+    gossip: bool = True
+    extra_listen: tuple[str, ...] = ()   # added to the listeners (the hub's loopback face)
+
+    @property
+    def is_lan(self) -> bool:
+        """Anything beyond the loopback default was asked for."""
+        return bool(self.connect or self.listen or self.config_file or self.multicast)
 
     def to_args(self) -> list[str]:
         """The same options as command-line flags, for child processes."""
@@ -32,6 +45,12 @@ class NetworkOptions:
             args += ["--listen", endpoint]
         if self.config_file:
             args += ["--zenoh-config", self.config_file]
+        if self.multicast:
+            args += ["--multicast"]
+        if not self.gossip:
+            args += ["--no-gossip"]
+        if self.mode != "peer":
+            args += ["--zenoh-mode", self.mode]
         return args
 
 
@@ -44,19 +63,37 @@ def build(options: NetworkOptions) -> zenoh.Config:
                 from None
     else:
         config = zenoh.Config()
-        _insert(config, "mode", "peer")
+        _insert(config, "mode", options.mode)
         _insert(config, "scouting/multicast/enabled", False)
-        _insert(config, "scouting/gossip/enabled", True)
+        _insert(config, "scouting/gossip/enabled", options.gossip)
         _insert(config, "scouting/delay", 0)
         _insert(config, "connect/retry", {"period_init_ms": 20, "period_max_ms": 500,
                                           "period_increase_factor": 2})
+    if options.config_file and options.mode == "router":
+        _insert(config, "mode", "router")
     if options.listen:
-        _insert(config, "listen/endpoints", list(options.listen))
-    elif not options.config_file:
-        _insert(config, "listen/endpoints", [LOOPBACK_LISTEN])
+        listen = list(options.listen)
+    elif options.config_file:
+        listen = _file_listeners(config, options.mode)
+    else:
+        listen = [] if options.extra_listen or options.mode == "client" else [LOOPBACK_LISTEN]
+    _insert(config, "listen/endpoints", listen + list(options.extra_listen))
     if options.connect:
         _insert(config, "connect/endpoints", list(options.connect))
+    if options.multicast:
+        _insert(config, "scouting/multicast/enabled", True)
+        _insert(config, "scouting/multicast/address", MULTICAST_GROUP)
+        _insert(config, "scouting/multicast/listen", True)
+        _insert(config, "scouting/multicast/autoconnect",
+                {"router": ["router"], "peer": ["router", "peer"]})
     return config
+
+
+def _file_listeners(config: zenoh.Config, mode: str) -> list[str]:
+    raw = json.loads(config.get_json("listen/endpoints"))
+    if isinstance(raw, dict):
+        raw = raw.get(mode, [])
+    return list(raw or [])
 
 
 def _insert(config: zenoh.Config, key: str, value: object) -> None:
