@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import os
 import resource
 import signal
 import sys
@@ -89,7 +88,7 @@ class Agent:
                 wire.stage_key(run, j), zenoh.handlers.FifoChannel(FIFO_CAPACITY))
             self._declared.append(self._stage_subs[j])
         self.stage_pub = self.session.declare_publisher(
-            wire.stage_key(run, me), express=os.environ.get("AGENTD_EXPRESS", "1") == "1",
+            wire.stage_key(run, me), express=False,
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
         # Telemetry never blocks the agent: a full queue drops, the observer asks again.

@@ -8,8 +8,13 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
+
+# numpy is imported inside the matrix functions only: agent processes load topologies but
+# never need a matrix, and skipping numpy saves ~0.1 s of start-up and ~10 MB per process.
 
 
 @dataclass(frozen=True)
@@ -45,6 +50,7 @@ class Graph:
 
 
 def adjacency(graph: Graph) -> np.ndarray:
+    import numpy as np
     index = graph.index
     a = np.zeros((len(graph.ids), len(graph.ids)))
     for e in graph.edges:
@@ -54,6 +60,7 @@ def adjacency(graph: Graph) -> np.ndarray:
 
 def laplacian(graph: Graph) -> np.ndarray:
     """L = D - A with D the in-degree matrix."""
+    import numpy as np
     a = adjacency(graph)
     return np.diag(a.sum(axis=1)) - a
 
@@ -93,6 +100,7 @@ def omega(graph: Graph) -> np.ndarray:
     Solves omega^T L = 0, 1^T omega = 1 as one least-squares system; for a strongly connected
     graph the solution is unique and positive.
     """
+    import numpy as np
     lap = laplacian(graph)
     n = lap.shape[0]
     system = np.vstack([lap.T, np.ones((1, n))])
@@ -109,6 +117,7 @@ def consensus_point(graph: Graph, xbar: Sequence[float], rho: Sequence[float]) -
     x = xbar + z - R w, omega^T w_dot = omega^T L x = 0 and w(0) = 0, so at consensus (z -> 0)
     omega^T R^{-1} (xbar - c 1) = 0: c = sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i).
     """
+    import numpy as np
     w = omega(graph)
     xb, r = np.asarray(xbar, dtype=float), np.asarray(rho, dtype=float)
     return float(np.sum(w * xb / r) / np.sum(w / r))
