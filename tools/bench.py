@@ -150,9 +150,10 @@ def main() -> None:
         for n in sizes[1:]:
             t_end = steps_for[n] * 0.01
             variants = [("ring+chords", 1, "exact"), ("random", 1, "exact"),
-                        ("ring+chords", 1, "hold"), ("ring+chords", 2, "exact")]
-            if n == 64 and not a.full:
-                variants = variants[:3]
+                        ("ring+chords", 1, "hold"), ("ring+chords", 2, "exact"),
+                        ("random", 2, "exact"), ("ring+chords", 2, "hold")]
+            if not a.full:   # the default stays near 5 minutes on 2 cores
+                variants = variants[:3] if n == 16 else variants[:2]
             for shape, order, coupling in variants:
                 make = ring_with_chords if shape == "ring+chords" else random_strongly_connected
                 data = make(n, order=order, t_end=t_end, seed=n)
@@ -188,6 +189,20 @@ def main() -> None:
             cen.append({"solver": "vectorised", "agents": n,
                         "reps": repeat(reps, lambda t=topo: centralised(t, vectorised))})
         results["centralised"] = cen
+
+        log("hold vs exact at t_end (reference solver, bit-identical to a distributed run)")
+        results["hold_deviation"] = []
+        for order in () if a.quick else (1, 2):
+            finals = {c: reference.simulate(with_overrides(load(PAPER[order]), coupling=c))
+                      .final_state for c in ("exact", "hold")}
+            topo = load(PAPER[order])
+            results["hold_deviation"].append({
+                "order": order, "t_end": topo.settings.t_end,
+                "x_hold_minus_exact": max(abs(finals["hold"][i][0] - finals["exact"][i][0])
+                                          for i in finals["exact"]),
+                "x_hold_minus_predicted": max(abs(finals["hold"][i][0]
+                                                  - topo.predicted_consensus())
+                                              for i in finals["exact"])})
 
         if a.full:
             log("paper cases end to end, recorded")
@@ -256,14 +271,14 @@ def write_markdown(r: dict, path: Path) -> None:
                  for x in run["reps"]]
         lines.append(f"| {n} | {fmt(stats(times))} |")
 
-    lines += ["", "### hold vs exact: deviation of x at t_end (paper graph, same run length)",
-              "", "| order | max_i abs(x_hold - x_exact) |", "|---|---|"]
-    for order in (1, 2):
-        ex = next(x for x in r["lockstep"] if x["shape"] == "paper" and x["order"] == order
-                  and x["coupling"] == "exact")["reps"][0]["final"]
-        ho = next(x for x in r["lockstep"] if x["shape"] == "paper" and x["order"] == order
-                  and x["coupling"] == "hold")["reps"][0]["final"]
-        lines.append(f"| {order} | {max(abs(ex[i][0] - ho[i][0]) for i in ex):.3e} |")
+    lines += ["", "### hold vs exact: the paper's cases at t_end (dt = 0.01)", "",
+              "| case | t_end s | max_i abs(x_hold - x_exact) | max_i abs(x_hold - omega^T xbar) |",
+              "|---|---|---|---|"]
+    if not r["hold_deviation"]:
+        lines.append("| (not measured with --quick) | | | |")
+    for h in r["hold_deviation"]:
+        lines.append(f"| {h['order']} | {h['t_end']:g} | {h['x_hold_minus_exact']:.3e} | "
+                     f"{h['x_hold_minus_predicted']:.3e} |")
 
     o = r["observer"]
     without = stats([x["run_s"] for x in o["without"]])

@@ -1,0 +1,27 @@
+"""The benchmark tools run (their figures are for BENCHMARKS.md, not checked here)."""
+
+import subprocess
+import sys
+
+import pytest
+
+from conftest import ROOT
+
+pytestmark = pytest.mark.process
+
+
+def test_floor_ring_exchanges_in_lockstep():
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        import floor
+    finally:
+        sys.path.pop(0)
+    result = floor.ring(3, 300)
+    assert result["agents"] == 3 and result["rounds"] == 300
+    assert result["agent_stages_per_s"] > 0 and result["cpu_us_per_agent_stage"] > 0
+
+
+def test_bench_help():
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench.py"), "--help"],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0 and "--quick" in out.stdout
