@@ -18,7 +18,6 @@ from __future__ import annotations
 import asyncio
 import json
 import resource
-import signal
 import sys
 import threading
 import time
@@ -30,6 +29,7 @@ from agentd import wire
 from agentd.closed_loop import EXCHANGES, NonFiniteState, build_integrator
 from agentd.mailbox import Mailbox, NeighbourLost
 from agentd.presence import Presence
+from agentd.process import run_until_signal
 from agentd.samples import SampleLog
 from agentd.topology import Topology
 from agentd.zconfig import NetworkOptions, open_session
@@ -273,15 +273,5 @@ class StartTimeout(RuntimeError):
 
 
 def main(topo: Topology, agent_id: str, opts: AgentOptions, net: NetworkOptions) -> int:
-    async def runner() -> int:
-        task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
-        try:
-            return await Agent(topo, agent_id, opts, net).run()
-        except asyncio.CancelledError:
-            print(f"agent {agent_id}: stopped by signal", file=sys.stderr)
-            return 130
-
-    return asyncio.run(runner())
+    return run_until_signal(lambda: Agent(topo, agent_id, opts, net).run(),
+                            f"agent {agent_id}: stopped by signal")

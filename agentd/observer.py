@@ -10,13 +10,13 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import sys
 import time
 from dataclasses import dataclass, field
 
 from agentd import recording, wire
 from agentd.presence import Presence, post
+from agentd.process import run_until_signal
 from agentd.topology import Topology
 from agentd.zconfig import NetworkOptions, open_session
 
@@ -158,15 +158,5 @@ class Observer:
 
 
 def main(topo: Topology, opts: ObserverOptions, net: NetworkOptions) -> int:
-    async def runner() -> int:
-        task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
-        try:
-            return await Observer(topo, opts, net).run()
-        except asyncio.CancelledError:
-            print("observer: stopped by signal; recording closed", file=sys.stderr)
-            return 130
-
-    return asyncio.run(runner())
+    return run_until_signal(lambda: Observer(topo, opts, net).run(),
+                            "observer: stopped by signal; recording closed")

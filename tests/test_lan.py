@@ -243,3 +243,36 @@ def test_a_host_that_never_comes_up_gives_a_clear_error(lan, tmp_path):
     assert re.search(r"agent 2: after 3 s still missing: [^(]*agent 3", err), err
     assert f"tcp/{net.addresses[0]}:7447" in err          # where it looked
     assert time.monotonic() - t0 < 45
+
+
+def test_observer_alone_on_a_host_with_a_users_zenoh_config(lan, tmp_path):
+    net = lan(2)
+    run_id = f"obs-{os.getpid()}"
+    t_end = "1"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    config = tmp_path / "zenoh.json5"
+    config.write_text(f"""{{
+  // a user's own Zenoh config: explicit peer, no scouting
+  mode: "router",
+  connect: {{ endpoints: ["tcp/{net.addresses[0]}:7447"] }},
+  listen: {{ endpoints: [] }},
+  scouting: {{ multicast: {{ enabled: false }}, gossip: {{ enabled: false }} }},
+}}
+""")
+    procs = [
+        net.run(0, "launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
+                "1,2,3,4", "--listen", f"tcp/{net.addresses[0]}:7447", "--expect-observer",
+                "--quiet", log=tmp_path / "o0"),
+        net.run(1, "launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
+                "none", "--zenoh-config", str(config), "--record", str(tmp_path / "o.rrd"),
+                "--json", str(tmp_path / "o.json"), "--quiet", log=tmp_path / "o1"),
+    ]
+    codes = finish(procs)
+    # Both hosts know every final state, so both judge consensus: not reached after 1 s.
+    assert codes == [1, 1], [text(tmp_path / f"o{k}.err") for k in range(2)]
+    result = json.loads((tmp_path / "o.json").read_text())
+    assert result["agents"] == {}                             # no agent ran on this host
+    assert_matches_reference(result, topo, {})
+    recording = rrd.read(str(tmp_path / "o.rrd"))
+    for agent in topo.agents:
+        assert len(recording.steps(f"x/{agent.id}")) == topo.settings.n_steps + 1
