@@ -1,6 +1,6 @@
 """agentd benchmarks, measured against a floor measured in the same run.
 
-    python tools/bench.py            # about 6 minutes on a 2-core machine
+    python tools/bench.py            # about 6-7 minutes on a 2-core machine
     python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
     python tools/bench.py --full     # adds the paper's cases end to end, 3 repetitions each
 
@@ -134,7 +134,7 @@ def main() -> None:
                                  "cpus": _cpus(), "platform": platform.platform()},
                      "quick": a.quick, "reps": reps}
     sizes = [4, 16] if a.quick else [4, 16, 64]
-    steps_for = {4: 500 if a.quick else 2000, 16: 100 if a.quick else 300, 64: 100}
+    steps_for = {4: 500 if a.quick else 1500, 16: 100 if a.quick else 200, 64: 100}
     rounds_for = {n: 4 * steps_for[n] for n in sizes}
 
     log("floor")
