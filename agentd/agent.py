@@ -67,6 +67,7 @@ class Agent:
         self.history: list[bytes] = []   # every telemetry batch sent, for replay
         self._declared: list = []
         self._stage_subs: dict = {}
+        self._thread: threading.Thread | None = None
         self.step = 0                    # last step started by the lockstep thread
 
     def _receive(self, j: str) -> bytes:
@@ -215,10 +216,9 @@ class Agent:
             raise failure[0]
 
     def _stop_lockstep(self) -> None:
-        thread = getattr(self, "_thread", None)
-        if thread is not None and thread.is_alive():
+        if self._thread is not None and self._thread.is_alive():
             self._abort(NeighbourLost("stopped"))
-            thread.join(timeout=5.0)
+            self._thread.join(timeout=5.0)
 
     async def _finish(self) -> bool:
         run = self.opts.run_id

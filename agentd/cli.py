@@ -45,8 +45,6 @@ def _parser() -> argparse.ArgumentParser:
                            help="a Zenoh JSON5 config file used instead of agentd's defaults")
             z.add_argument("--multicast", action="store_true",
                            help="discover other hosts by multicast scouting (opt-in, LAN)")
-            z.add_argument("--no-gossip", dest="gossip", action="store_false",
-                           help=argparse.SUPPRESS)
             z.add_argument("--zenoh-mode", choices=["peer", "client", "router"],
                            default="peer", help=argparse.SUPPRESS)
 
@@ -123,7 +121,7 @@ def _network(args: argparse.Namespace) -> NetworkOptions:
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise InputError(f"{args.zenoh_config}: --zenoh-config: file not found")
     net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config,
-                         multicast=args.multicast, gossip=args.gossip, mode=args.zenoh_mode)
+                         multicast=args.multicast, mode=args.zenoh_mode)
     try:
         build(net)
     except ZenohConfigError as exc:

@@ -8,8 +8,8 @@ lines on stdout; their stderr is shown prefixed.
 
 Single machine (default): children are peers that find each other through the hub by
 gossip and exchange directly. LAN (any of --listen, --connect, --multicast, --zenoh-config):
-the hub is a Zenoh router that also listens/connects/scouts as asked, and the children talk
-only to their local hub (gossip off), so hosts are joined by hub-to-hub links only.
+the hub is a Zenoh router that also listens/connects/scouts as asked, and the children are
+Zenoh clients of their local hub, so hosts are joined by hub-to-hub links only.
 """
 
 from __future__ import annotations
@@ -109,7 +109,7 @@ class Launcher:
     def _say(self, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
 
-    async def _progress(self, t0: float) -> None:
+    async def _progress(self) -> None:
         steps = self.topo.settings.n_steps
         tty = sys.stderr.isatty()
         while True:
@@ -120,7 +120,7 @@ class Launcher:
             n = min(c.step for c in agents)
             line = (f"step {n}/{steps} ({100 * n / steps:4.1f} %)  "
                     f"t = {n * self.topo.settings.dt:.2f} s  "
-                    f"wall {time.perf_counter() - t0:.1f} s")
+                    f"wall {time.perf_counter() - self.t0:.1f} s")
             print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr,
                   flush=True)
 
@@ -150,7 +150,7 @@ class Launcher:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._interrupt)
-        t0 = self.t0 = time.perf_counter()
+        self.t0 = time.perf_counter()
         local = free_loopback_endpoint()
         if self.net.is_lan:
             hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
@@ -159,8 +159,7 @@ class Launcher:
             hub_net = NetworkOptions(listen=(local,))
             self.child_net = NetworkOptions(connect=(local,))
         hub = open_session(hub_net)
-        watchers: list[asyncio.Task] = []
-        progress = asyncio.create_task(self._progress(t0))
+        progress = asyncio.create_task(self._progress())
         try:
             if self.opts.record:
                 await self._spawn("observer", self._command("observer", "--out",
@@ -185,7 +184,7 @@ class Launcher:
             hub.close()
         if sys.stderr.isatty() and not self.opts.quiet:
             print(file=sys.stderr)
-        return self._report(time.perf_counter() - t0)
+        return self._report(time.perf_counter() - self.t0)
 
     def _where_we_looked(self) -> str:
         n = self.net
@@ -239,16 +238,14 @@ class Launcher:
             elif observer and observer["agents"][a.id]["final"]:
                 final = observer["agents"][a.id]["final"]   # a remote agent, as recorded
                 finals[a.id] = (final["x"], final["v"])
-        extra = {i: {"host": "here", "dropped": results[i]["dropped"],
+        split = self.opts.agents is not None       # a host column only for split runs
+        extra = {i: {**({"host": "here"} if split else {}), "dropped": results[i]["dropped"],
                      "cpu_s": f"{results[i]['cpu_s']:.2f}",
                      "rss_MB": f"{results[i]['rss_mb']:.0f}"} for i in local}
         extra.update({i: {"host": "remote"} for i in finals if i not in local})
         summary = None
         if len(finals) == len(self.topo.agents):
             summary = summarize(self.topo, finals)
-            if self.opts.agents is None:
-                extra = {i: {k: v for k, v in e.items() if k != "host"}
-                         for i, e in extra.items()}
             print(format_table(summary, extra))
         else:
             print(f"{self.topo.name}: this host ran agents {', '.join(local) or 'none'}; "

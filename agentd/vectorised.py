@@ -12,6 +12,7 @@ bit-for-bit checks use agentd.reference; this solver is for speed and what-ifs.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from itertools import groupby
 
 import numpy as np
 
@@ -65,23 +66,16 @@ def _groups(topo: Topology, order_: list[int]) -> list[_Group]:
     variables = ("x",) if order == 1 else ("x", "v")
     groups: list[_Group] = []
     start = 0
-    while start < len(order_):
-        n_params = topo.agents[order_[start]].controller.n_params
-        stop = start
-        while stop < len(order_) and topo.agents[order_[stop]].controller.n_params == n_params:
-            stop += 1
-        agents = [topo.agents[k] for k in order_[start:stop]]
-        regressors = []
-        lo = 0
-        while lo < len(agents):
-            hi = lo
-            while hi < len(agents) and agents[hi].phi_text == agents[lo].phi_text:
-                hi += 1
-            regressors.append((slice(lo, hi),
-                               compile_vector(agents[lo].phi_text, variables, "numpy")))
+    for n_params, members in groupby(order_, key=lambda k: topo.agents[k].controller.n_params):
+        agents = [topo.agents[k] for k in members]
+        regressors, lo = [], 0
+        for texts, same in groupby(agents, key=lambda a: a.phi_text):
+            hi = lo + len(list(same))
+            regressors.append((slice(lo, hi), compile_vector(texts, variables, "numpy")))
             lo = hi
         gains = Gains(*(np.array([getattr(a.controller.gains, f) for a in agents])
                         for f in ("rho", "nu", "gamma", "lam")))
+        stop = start + len(agents)
         groups.append(_Group(
             slice(start, stop), n_params, regressors, np.array([a.plant.b for a in agents]),
             [np.array([a.plant.theta[p] for a in agents]) for p in range(n_params)],

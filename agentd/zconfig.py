@@ -28,7 +28,7 @@ class NetworkOptions:
     config_file: str | None = None       # user JSON5; agentd then sets only endpoints given
     multicast: bool = False              # multicast scouting (opt-in, LAN only)
     mode: str = "peer"                   # "router": a hub on a LAN; "client": its children
-    gossip: bool = True
+    gossip: bool = True                  # off for a LAN hub (other hosts via its links only)
     extra_listen: tuple[str, ...] = ()   # added to the listeners (the hub's loopback face)
 
     @property
@@ -47,8 +47,6 @@ class NetworkOptions:
             args += ["--zenoh-config", self.config_file]
         if self.multicast:
             args += ["--multicast"]
-        if not self.gossip:
-            args += ["--no-gossip"]
         if self.mode != "peer":
             args += ["--zenoh-mode", self.mode]
         return args
