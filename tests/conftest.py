@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from agentd.generate import to_toml
+from agentd.formats.topology import to_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 FIRST = ROOT / "topologies" / "psillakis-first-order.toml"

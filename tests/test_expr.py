@@ -4,7 +4,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from agentd.expr import ExpressionError, compile_expression, compile_vector
+from agentd.core.expr import ExpressionError, compile_expression, compile_vector
 
 
 @pytest.mark.parametrize("text, x, v, expected", [

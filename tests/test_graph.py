@@ -3,7 +3,7 @@ from fractions import Fraction
 import numpy as np
 import pytest
 
-from agentd.graph import (
+from agentd.core.graph import (
     Edge,
     Graph,
     adjacency,
@@ -13,7 +13,7 @@ from agentd.graph import (
     omega,
     unreachable_pairs,
 )
-from agentd.topology import load
+from agentd.formats.topology import load
 
 from conftest import FIRST, SECOND
 

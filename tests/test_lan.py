@@ -16,10 +16,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agentd import rrd
-from agentd.recording import signal_paths
-from agentd.reference import simulate
-from agentd.topology import load, with_overrides
+from agentd.core.reference import simulate
+from agentd.formats import rrd
+from agentd.formats.recording import signal_paths
+from agentd.formats.topology import load, with_overrides
 
 from conftest import FIRST, ROOT, SECOND
 

@@ -6,10 +6,10 @@ import math
 import numpy as np
 import pytest
 
-from agentd.control import nussbaum
-from agentd.graph import laplacian
-from agentd.reference import simulate
-from agentd.topology import load, with_overrides
+from agentd.core.control import nussbaum
+from agentd.core.graph import laplacian
+from agentd.core.reference import simulate
+from agentd.formats.topology import load, with_overrides
 
 from conftest import FIRST, SECOND
 

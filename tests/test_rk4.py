@@ -1,7 +1,7 @@
 import itertools
 import math
 
-from agentd import rk4
+from agentd.core import rk4
 
 
 def solve(dt: float, t_end: float = 2.0) -> float:

@@ -16,12 +16,12 @@ import msgpack
 import numpy as np
 import pytest
 
-from agentd import rrd, wire
-from agentd.launcher import free_loopback_endpoint
-from agentd.recording import signal_paths
-from agentd.reference import simulate
-from agentd.topology import load, with_overrides
-from agentd.zconfig import NetworkOptions, open_session
+from agentd.core.reference import simulate
+from agentd.formats import rrd, wire
+from agentd.formats.recording import signal_paths
+from agentd.formats.topology import load, with_overrides
+from agentd.runtime.launcher import free_loopback_endpoint
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 from conftest import FIRST, SECOND, agentd
 
@@ -184,10 +184,8 @@ def test_malformed_messages_are_dropped_counted_and_the_run_completes(tmp_path):
     assert victim["dropped"] > 0, victim
     reasons = victim["drop_reasons"]
     assert sum(reasons.values()) == victim["dropped"]
-    for expected in ("not msgpack: ExtraData", "not a msgpack map", "unsupported version 99",
-                     "sender '2' does not match key of '1'", "bad tag (0, 7)",
-                     "field 'x' missing or not float/int", "non-finite stage value",
-                     "tag too far ahead"):
+    for expected in ("not msgpack", "not a map", "bad version", "wrong sender", "bad tag",
+                     "bad field", "non-finite value", "tag too far ahead"):
         assert reasons.get(expected, 0) > 0, (expected, reasons)
     assert all(data["agents"][i]["dropped"] == 0 for i in ("1", "2", "3"))
     assert data["observer"]["bad_messages"] > 0

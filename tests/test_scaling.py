@@ -2,10 +2,10 @@
 
 import pytest
 
-from agentd import reference, vectorised
-from agentd.generate import random_strongly_connected, ring_with_chords, to_toml
-from agentd.graph import is_strongly_connected, omega
-from agentd.topology import load, parse, with_overrides
+from agentd.core import reference, vectorised
+from agentd.core.generate import random_strongly_connected, ring_with_chords
+from agentd.core.graph import is_strongly_connected, omega
+from agentd.formats.topology import load, parse, to_toml, with_overrides
 
 from conftest import FIRST, SECOND
 

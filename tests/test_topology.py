@@ -5,8 +5,8 @@ import time
 
 import pytest
 
-from agentd import cli
-from agentd.topology import TopologyError, load
+from agentd.formats.topology import TopologyError, load
+from agentd.runtime import cli
 
 from conftest import FIRST, SECOND, agentd, shipped
 

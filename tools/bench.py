@@ -21,10 +21,11 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
-from agentd import reference, rrd, vectorised
-from agentd.generate import random_strongly_connected, ring_with_chords, to_toml
-from agentd.recording import signal_paths
-from agentd.topology import load, parse, with_overrides
+from agentd.core import reference, vectorised
+from agentd.core.generate import random_strongly_connected, ring_with_chords
+from agentd.formats import rrd
+from agentd.formats.recording import signal_paths
+from agentd.formats.topology import load, parse, to_toml, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 FLOOR = ROOT / "tools" / "floor.py"

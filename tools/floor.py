@@ -24,8 +24,8 @@ import time
 import msgpack
 import zenoh
 
-from agentd.launcher import free_loopback_endpoint
-from agentd.zconfig import NetworkOptions, open_session
+from agentd.runtime.launcher import free_loopback_endpoint
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 
 def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 60.0) -> None:

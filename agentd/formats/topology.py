@@ -9,18 +9,18 @@ from __future__ import annotations
 import math
 import re
 import tomllib
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
-from agentd.control import ControllerSpec, Gains
-from agentd.expr import ExpressionError, compile_vector
-from agentd.graph import Edge, Graph, consensus_point, unreachable_pairs
-from agentd.plant import PlantParams
+from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
+from agentd.core.expr import ExpressionError, compile_vector
+from agentd.core.graph import Edge, Graph, unreachable_pairs
+from agentd.core.plant import PlantParams
+from agentd.core.spec import COUPLINGS, AgentSpec, RunSettings, Topology
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
-COUPLINGS = ("exact", "hold")
-GAIN_FIELDS = {"rho": "rho", "nu": "nu", "gamma": "gamma", "lambda": "lam"}
+GAIN_FIELDS = {file_name: attr for attr, file_name in GAIN_FILE_NAMES.items()}
 
 
 class TopologyError(ValueError):
@@ -29,49 +29,6 @@ class TopologyError(ValueError):
     def __init__(self, problems: list[str]) -> None:
         super().__init__("\n".join(problems))
         self.problems = problems
-
-
-@dataclass(frozen=True)
-class AgentSpec:
-    id: str
-    x0: float
-    v0: float
-    plant: PlantParams          # hidden parameters: only the simulated plant gets these
-    controller: ControllerSpec  # what the controller may know
-    phi_text: tuple[str, ...]
-
-
-@dataclass(frozen=True)
-class RunSettings:
-    order: int
-    dt: float
-    t_end: float
-    tolerance: float
-    coupling: str = "exact"
-    telemetry_batch: int = 100
-
-    @property
-    def n_steps(self) -> int:
-        return round(self.t_end / self.dt)
-
-
-@dataclass(frozen=True)
-class Topology:
-    path: str
-    name: str
-    settings: RunSettings
-    agents: tuple[AgentSpec, ...]
-    graph: Graph
-
-    def agent(self, agent_id: str) -> AgentSpec:
-        for a in self.agents:
-            if a.id == agent_id:
-                return a
-        raise KeyError(agent_id)
-
-    def predicted_consensus(self) -> float:
-        return consensus_point(self.graph, [a.controller.xbar for a in self.agents],
-                               [a.controller.gains.rho for a in self.agents])
 
 
 class _Checker:
@@ -356,3 +313,41 @@ def _edges(c: _Checker, raw: Any, ids: set[str]) -> list[Edge]:
             seen.add((source, listener))
             edges.append(Edge(listener=listener, source=source, weight=weight))
     return edges
+
+
+def to_toml(data: dict) -> str:
+    """Write topology-file data as TOML (tables, arrays of tables, inline tables)."""
+
+    def value(v: object) -> str:
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, float):
+            if v != v:
+                return "nan"
+            if v in (float("inf"), float("-inf")):
+                return "inf" if v > 0 else "-inf"
+            return repr(v)
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, list):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        if isinstance(v, dict):
+            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
+        raise TypeError(f"cannot write {type(v).__name__} as TOML")
+
+    def is_table_array(v: object) -> bool:
+        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
+
+    lines = [f"{k} = {value(v)}" for k, v in data.items()
+             if not isinstance(v, dict) and not is_table_array(v)]
+    for k, v in data.items():
+        if isinstance(v, dict):
+            lines.append(f"[{k}]")
+            lines += [f"{kk} = {value(vv)}" for kk, vv in v.items()]
+        elif is_table_array(v):
+            for item in v:
+                lines.append(f"[[{k}]]")
+                lines += [f"{kk} = {value(vv)}" for kk, vv in item.items()]
+    return "\n".join(lines) + "\n"

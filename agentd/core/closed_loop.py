@@ -11,20 +11,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-from agentd import rk4
-from agentd.control import Controller, Signals
-from agentd.plant import SimulatedPlant
-from agentd.topology import AgentSpec
-from agentd.vec import weighted_disagreement
-
-# Which RK4 stages exchange neighbour values, per coupling mode. "exact": every stage (the
-# coupled ODE integrated exactly as one system); "hold": stage 0 only, neighbours' values held
-# constant within the step (zero-order hold, a digital controller sampling once per period).
-EXCHANGES = {"exact": (True, True, True, True), "hold": (True, False, False, False)}
+from agentd.core import rk4
+from agentd.core.control import Controller, Signals
+from agentd.core.plant import SimulatedPlant
+from agentd.core.spec import AgentSpec
+from agentd.core.vector import weighted_disagreement
 
 
 class NonFiniteState(ArithmeticError):
-    pass
+    """The agent's state (or stage output) became inf or nan at `step`."""
+
+    def __init__(self, step: int, t: float) -> None:
+        super().__init__(f"state became non-finite at step {step} (t = {t:.6g} s)")
+        self.step, self.t = step, t
 
 
 class AgentDynamics:
@@ -62,7 +61,10 @@ class AgentIntegrator:
     def stage_output(self) -> tuple[float, float]:
         """(x, v) at the current stage input; v is 0.0 for first-order agents."""
         measured = self.dynamics.plant.measure(self._input[:self.dynamics.split])
-        return measured[0], (measured[1] if len(measured) > 1 else 0.0)
+        x, v = measured[0], (measured[1] if len(measured) > 1 else 0.0)
+        if x - x != 0.0 or v - v != 0.0:          # inf or nan (cheaper than math.isfinite)
+            raise NonFiniteState(self.step, self.step * self.dt)
+        return x, v
 
     def advance(self, nbr_x: Sequence[float], nbr_v: Sequence[float],
                 integrate: bool = True) -> Signals:
@@ -79,12 +81,22 @@ class AgentIntegrator:
         if self.stage == rk4.STAGES:
             self.y = rk4.combine(self.y, self._k, self.dt)
             if not all(math.isfinite(c) for c in self.y):
-                raise NonFiniteState(f"state became non-finite at step {self.step + 1}")
+                raise NonFiniteState(self.step + 1, (self.step + 1) * self.dt)
             self._k, self.stage = [], 0
             self.step += 1
         self._input = rk4.stage_input(self.y, self._k[-1] if self._k else None, self.stage,
                                       self.dt)
         return signals
+
+
+    def snapshot(self) -> dict:
+        return {"y": list(self.y), "step": self.step, "stage": self.stage,
+                "k": [list(k) for k in self._k], "input": list(self._input)}
+
+    def restore(self, snap: dict) -> None:
+        self.y, self.step, self.stage = list(snap["y"]), snap["step"], snap["stage"]
+        self._k = [list(k) for k in snap["k"]]
+        self._input = list(snap["input"])
 
 
 def build_integrator(spec: AgentSpec, in_weights: Sequence[float], dt: float) -> AgentIntegrator:

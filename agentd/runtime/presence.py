@@ -1,8 +1,9 @@
 """Which liveliness tokens of a run are present, fed from Zenoh threads into asyncio.
 
-Tokens (see wire.py): an agent's `alive` token, its `done` token, the observer's `alive`
-token and its per-agent `recorded` tokens. Each watched key gets its own liveliness
-subscriber (no wildcard over agents), with history so tokens declared earlier are reported.
+Tokens (see agentd/formats/wire.py): an agent's `alive` token, its `done` token, the
+observer's `alive` token and its per-agent `recorded` tokens. Each watched key gets its own
+liveliness subscriber (no wildcard over agents), with history so tokens declared earlier are
+reported.
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ class Presence:
         self.seen: set[str] = set()          # keys that were present at some point
         self._on_change = on_change
         self._changed = asyncio.Event()
+        self._closed = False
         self._subscribers = [
             session.liveliness().declare_subscriber(
                 key, lambda sample: post(loop, self._update, str(sample.key_expr),
@@ -38,6 +40,8 @@ class Presence:
         ]
 
     def _update(self, key: str, alive: bool) -> None:
+        if self._closed:             # posted before close(), run after: nothing to do
+            return
         if alive:
             self.present.add(key)
             self.seen.add(key)
@@ -68,6 +72,7 @@ class Presence:
         return True
 
     def close(self) -> None:
+        self._closed = True
         for sub in self._subscribers:
             sub.undeclare()
         self._subscribers.clear()

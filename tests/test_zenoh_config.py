@@ -2,7 +2,7 @@
 
 import json
 
-from agentd.zconfig import NetworkOptions, build
+from agentd.runtime.zenoh_config import NetworkOptions, build
 
 
 def get(config, key):

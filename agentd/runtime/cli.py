@@ -12,8 +12,9 @@ import os
 import sys
 from pathlib import Path
 
-from agentd.topology import ID_PATTERN, Topology, TopologyError, load, with_overrides
-from agentd.zconfig import NetworkOptions, ZenohConfigError, build
+from agentd.core.spec import Topology
+from agentd.formats.topology import ID_PATTERN, TopologyError, load, with_overrides
+from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
 
 EXIT_BAD_INPUT = 2
 OVERRIDES = ("dt", "t_end", "tolerance", "coupling")
@@ -159,7 +160,7 @@ def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] |
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
-    from agentd import launcher
+    from agentd.runtime import launcher
     topo = _topology(args)
     net = _network(args)
     _output_path(args.record, "--record")
@@ -179,15 +180,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
-    from agentd import reference
-    from agentd.summary import format_table, summarize
+    from agentd.core import reference
+    from agentd.core.summary import format_table, summarize
     topo = _topology(args)
     _output_path(args.record, "--record")
     _output_path(args.json, "--json")
     if args.solver == "vectorised" and args.record:
         raise InputError("--record: only the reference solver records every sample")
     if args.solver == "vectorised":
-        from agentd import vectorised
+        from agentd.core import vectorised
         traj = vectorised.simulate(topo)
     else:
         traj = reference.simulate(topo)
@@ -196,7 +197,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     summary = summarize(topo, finals)
     print(format_table(summary))
     if args.record:
-        from agentd.recording import record_trajectory
+        from agentd.formats.recording import record_trajectory
         scalars = record_trajectory(args.record, traj)
         print(f"recorded {scalars} scalars to {args.record}")
     if args.json:
@@ -206,7 +207,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
 
 
 def cmd_check(args: argparse.Namespace) -> int:
-    from agentd.graph import laplacian, omega
+    from agentd.core.graph import laplacian, omega
     topo = _topology(args)
     s = topo.settings
     print(f"{topo.path}: OK: {topo.name}, {len(topo.agents)} agents, {len(topo.graph.edges)} "
@@ -221,7 +222,7 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from agentd import agent
+    from agentd.runtime import agent
     topo = _topology(args)
     if args.id not in topo.graph.ids:
         raise InputError(f"{args.topology}: --id: no agent {args.id!r} in the file")
@@ -231,7 +232,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
-    from agentd import observer
+    from agentd.runtime import observer
     topo = _topology(args)
     _output_path(args.out, "--out")
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,

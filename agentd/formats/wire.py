@@ -8,17 +8,26 @@ from __future__ import annotations
 import math
 import sys
 from array import array
-from dataclasses import dataclass
-from typing import NamedTuple
 
 import msgpack
 
+from agentd.core.node import StageValue
+from agentd.core.rk4 import STAGES
+from agentd.core.samples import COLUMNS, TelemetryBatch
+
 VERSION = 1
-FLOAT_COLUMNS = ("t", "x", "v", "z", "s", "zeta", "n_zeta", "u")
+# Why a message was refused: a fixed set (the counters a sender can never extend).
+WIRE_REASONS = ("not msgpack", "not a map", "bad version", "wrong sender", "bad field",
+                "bad tag", "non-finite value", "bad telemetry")
 
 
 class WireError(ValueError):
-    """A message that is not a valid agentd message of this version; it is dropped."""
+    """A message that is not a valid agentd message of this version; it is dropped.
+    `reason` is one of WIRE_REASONS; the text may say more (for logs, never for counters)."""
+
+    def __init__(self, reason: str, detail: str = "") -> None:
+        super().__init__(f"{reason}: {detail}" if detail else reason)
+        self.reason = reason
 
 
 # --- key expressions --------------------------------------------------------------------
@@ -36,7 +45,53 @@ def telemetry_wildcard(run: str) -> str:
 
 
 def history_key(run: str, agent: str) -> str:
+    """Queryable of an agent's recent telemetry batches; batch k is replied on .../k."""
     return f"agentd/{run}/agent/{agent}/history"
+
+
+def batch_key(run: str, agent: str, index: int) -> str:
+    return f"{history_key(run, agent)}/{index}"
+
+
+def window_key(run: str, agent: str) -> str:
+    """Queryable of an agent's recent stage values; tag t is replied on .../t."""
+    return f"agentd/{run}/agent/{agent}/window"
+
+
+# --- query parameters (bounded: a query never asks for more than MAX_PER_QUERY items) -------
+MAX_PER_QUERY = 64
+
+
+def window_parameters(first: int, count: int) -> str:
+    return f"from={first};count={count}"
+
+
+def window_request(parameters: object) -> tuple[int, int]:
+    """(first tag, count) of a window query; count is clamped to MAX_PER_QUERY."""
+    first, count = _int(parameters.get("from")), _int(parameters.get("count"))
+    if first is None or count is None:
+        return 0, 0
+    return first, min(count, MAX_PER_QUERY)
+
+
+def history_parameters(indices: list[int]) -> str:
+    return "batches=" + ",".join(map(str, indices[:MAX_PER_QUERY]))
+
+
+def history_request(parameters: object) -> list[int]:
+    raw = parameters.get("batches") or ""
+    out = []
+    for part in raw.split(",")[:MAX_PER_QUERY]:
+        value = _int(part)
+        if value is not None:
+            out.append(value)
+    return out
+
+
+def _int(text: object) -> int | None:
+    if not isinstance(text, str) or not text.isdigit() or len(text) > 18:
+        return None
+    return int(text)
 
 
 def alive_key(run: str, agent: str) -> str:
@@ -64,13 +119,6 @@ def recorded_key(run: str, agent: str) -> str:
 
 # --- stage messages ---------------------------------------------------------------------
 
-class StageValue(NamedTuple):
-    step: int
-    stage: int
-    x: float
-    v: float
-
-
 def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes:
     return msgpack.packb({"ver": VERSION, "id": agent, "step": step, "stage": stage,
                           "x": x, "v": v})
@@ -80,7 +128,8 @@ def _get(msg: dict, key: str, kind: type | tuple[type, ...]):
     value = msg.get(key)
     if isinstance(value, bool) or not isinstance(value, kind):
         kinds = kind if isinstance(kind, tuple) else (kind,)
-        raise WireError(f"field {key!r} missing or not {'/'.join(k.__name__ for k in kinds)}")
+        raise WireError("bad field", f"{key!r} missing or not "
+                        f"{'/'.join(k.__name__ for k in kinds)}")
     return value
 
 
@@ -88,28 +137,28 @@ def _unpack(payload: bytes) -> dict:
     try:
         msg = msgpack.unpackb(payload, raw=False, strict_map_key=True)
     except Exception as exc:  # msgpack raises several unrelated types on garbage
-        raise WireError(f"not msgpack: {type(exc).__name__}") from None
+        raise WireError("not msgpack", type(exc).__name__) from None
     if not isinstance(msg, dict):
-        raise WireError("not a msgpack map")
+        raise WireError("not a map")
     if msg.get("ver") != VERSION:
-        raise WireError(f"unsupported version {msg.get('ver')!r}")
+        raise WireError("bad version")
     return msg
 
 
 def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
     msg = _unpack(payload)
     if msg.get("id") != expected_sender:
-        raise WireError(f"sender {msg.get('id')!r} does not match key of {expected_sender!r}")
+        raise WireError("wrong sender")
     step, stage, x, v = msg.get("step"), msg.get("stage"), msg.get("x"), msg.get("v")
     # Fast path: exact types as encode_stage writes them (the hot path of every agent).
     if not (type(step) is int and type(stage) is int and type(x) is float
             and type(v) is float):
         step, stage = _get(msg, "step", int), _get(msg, "stage", int)
         x, v = float(_get(msg, "x", (float, int))), float(_get(msg, "v", (float, int)))
-    if step < 0 or not 0 <= stage < 4:
-        raise WireError(f"bad tag ({step}, {stage})")
+    if step < 0 or not 0 <= stage < STAGES:
+        raise WireError("bad tag")
     if not (math.isfinite(x) and math.isfinite(v)):
-        raise WireError("non-finite stage value")
+        raise WireError("non-finite value")
     return StageValue(step, stage, x, v)
 
 
@@ -124,7 +173,7 @@ def _f64_bytes(values: array) -> bytes:
 
 def _f64_array(raw: bytes, count: int, name: str) -> array:
     if not isinstance(raw, bytes) or len(raw) != 8 * count:
-        raise WireError(f"column {name!r} must be {count} little-endian float64")
+        raise WireError("bad telemetry", f"column {name!r} must be {count} float64")
     out = array("d")
     out.frombytes(raw)
     if sys.byteorder == "big":
@@ -132,23 +181,11 @@ def _f64_array(raw: bytes, count: int, name: str) -> array:
     return out
 
 
-@dataclass
-class TelemetryBatch:
-    agent: str
-    first: int                  # step index of the first sample
-    count: int
-    n_params: int
-    final: bool                 # the batch holding sample n_steps
-    dropped: int                # malformed messages this agent has dropped so far
-    columns: dict[str, array]   # FLOAT_COLUMNS, each `count` values
-    theta_hat: array            # count * n_params values, row-major
-
-
 def encode_telemetry(b: TelemetryBatch) -> bytes:
     msg = {"ver": VERSION, "id": b.agent, "first": b.first, "count": b.count,
            "n_params": b.n_params, "final": b.final, "dropped": b.dropped,
            "theta_hat": _f64_bytes(b.theta_hat)}
-    for name in FLOAT_COLUMNS:
+    for name in COLUMNS:
         msg[name] = _f64_bytes(b.columns[name])
     return msgpack.packb(msg, use_bin_type=True)
 
@@ -160,7 +197,7 @@ def decode_telemetry(payload: bytes) -> TelemetryBatch:
     n_params, dropped = _get(msg, "n_params", int), _get(msg, "dropped", int)
     final = msg.get("final")
     if not isinstance(final, bool) or first < 0 or count < 1 or n_params < 0:
-        raise WireError("bad telemetry header")
-    columns = {name: _f64_array(msg.get(name), count, name) for name in FLOAT_COLUMNS}
+        raise WireError("bad telemetry", "header")
+    columns = {name: _f64_array(msg.get(name), count, name) for name in COLUMNS}
     theta = _f64_array(msg.get("theta_hat"), count * n_params, "theta_hat")
     return TelemetryBatch(agent, first, count, n_params, final, dropped, columns, theta)

@@ -4,8 +4,8 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 
-from agentd.graph import omega
-from agentd.topology import Topology
+from agentd.core.graph import omega
+from agentd.core.spec import Topology
 
 
 def summarize(topo: Topology, finals: Mapping[str, tuple[float, float]]) -> dict:

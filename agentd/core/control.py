@@ -14,10 +14,10 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import NamedTuple
 
-from agentd.vec import dot
+from agentd.core.vector import dot
 
 
 def nussbaum(k: float, cos: Callable = math.cos) -> float:
@@ -32,6 +32,39 @@ class Gains:
     nu: float     # error feedback gain, eqs. (21)/(31)
     gamma: float  # adaptation gain, eqs. (19)/(29)
     lam: float    # filter gain lambda of s_i, eq. (25); unused for first-order agents
+
+
+GAIN_NAMES = tuple(f.name for f in fields(Gains))
+"""The gains in declaration order; topology files spell `lam` as `lambda`."""
+GAIN_FILE_NAMES = {name: "lambda" if name == "lam" else name for name in GAIN_NAMES}
+
+
+@dataclass(frozen=True)
+class Signal:
+    """One scalar signal of an agent, sampled once per step (telemetry, recording, plots)."""
+
+    name: str                 # column name in samples, on the wire and in exports
+    entity: str               # Rerun entity path prefix (entity/<agent id>)
+    label: str                # what the paper calls it
+    orders: tuple[int, ...]   # agent orders that have it
+
+
+SIGNALS = (
+    Signal("x", "x", "position x_i", (1, 2)),
+    Signal("v", "v", "velocity v_i", (2,)),
+    Signal("z", "z", "PI consensus error z_i (9)", (1, 2)),
+    Signal("s", "s", "filtered error s_i (25)", (2,)),
+    Signal("zeta", "zeta", "Nussbaum parameter zeta_i", (1, 2)),
+    Signal("n_zeta", "N_zeta", "Nussbaum gain N(zeta_i)", (1, 2)),
+    Signal("u", "u", "control input u_i", (1, 2)),
+)
+"""Every scalar signal; theta_hat_i (l_i entries) is the one vector signal."""
+SIGNAL_NAMES = tuple(sig.name for sig in SIGNALS)
+
+
+def signals_of(order: int) -> tuple[Signal, ...]:
+    """The signals an agent of this order has (first-order agents have no v_i, s_i)."""
+    return tuple(sig for sig in SIGNALS if order in sig.orders)
 
 
 @dataclass(frozen=True)

@@ -1,6 +1,6 @@
 """Generated topologies for scaling studies and benchmarks: the paper's four agent types
 repeated over larger strongly connected digraphs. Pure: returns topology-file data (dicts),
-which agentd.topology.parse validates like any file; `to_toml` writes it out.
+which agentd.formats.topology.parse validates like any file and `to_toml` writes out.
 """
 
 from __future__ import annotations
@@ -68,41 +68,3 @@ def random_strongly_connected(n: int, order: int = 1, degree: int = 2, dt: float
              for a, b in sorted(pairs)]
     return _document(f"random{n}-degree{degree}-order{order}", n, order, dt, t_end, edges,
                      rng)
-
-
-def to_toml(data: dict) -> str:
-    """Write topology-file data as TOML (tables, arrays of tables, inline tables)."""
-
-    def value(v: object) -> str:
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, float):
-            if v != v:
-                return "nan"
-            if v in (float("inf"), float("-inf")):
-                return "inf" if v > 0 else "-inf"
-            return repr(v)
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, list):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        if isinstance(v, dict):
-            return "{" + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + "}"
-        raise TypeError(f"cannot write {type(v).__name__} as TOML")
-
-    def is_table_array(v: object) -> bool:
-        return isinstance(v, list) and bool(v) and all(isinstance(x, dict) for x in v)
-
-    lines = [f"{k} = {value(v)}" for k, v in data.items()
-             if not isinstance(v, dict) and not is_table_array(v)]
-    for k, v in data.items():
-        if isinstance(v, dict):
-            lines.append(f"[{k}]")
-            lines += [f"{kk} = {value(vv)}" for kk, vv in v.items()]
-        elif is_table_array(v):
-            for item in v:
-                lines.append(f"[[{k}]]")
-                lines += [f"{kk} = {value(vv)}" for kk, vv in item.items()]
-    return "\n".join(lines) + "\n"

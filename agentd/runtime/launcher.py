@@ -24,12 +24,16 @@ import sys
 import time
 from dataclasses import dataclass, field, replace
 
-from agentd.summary import format_table, summarize
-from agentd.topology import Topology
-from agentd.zconfig import NetworkOptions, open_session
+from agentd.core.spec import Topology
+from agentd.core.summary import format_table, summarize
+from agentd.runtime.agent import EXIT_START_TIMEOUT
+from agentd.runtime.lifecycle import PARENT_ENV
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
 STOP_GRACE_S = 5.0
+MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
+REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
 
 
 def new_run_id() -> str:
@@ -78,11 +82,12 @@ class Launcher:
     async def _spawn(self, name: str, cmd: list[str]) -> None:
         proc = await asyncio.create_subprocess_exec(
             *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-            stdin=asyncio.subprocess.DEVNULL, start_new_session=True)
+            stdin=asyncio.subprocess.DEVNULL, start_new_session=True,
+            env={**os.environ, PARENT_ENV: str(os.getpid())})
         self.children.append(Child(name, proc))
 
     async def _read_events(self, child: Child) -> None:
-        async for line in child.proc.stdout:
+        async for line in lines(child.proc.stdout):
             try:
                 event = json.loads(line)
             except ValueError:
@@ -95,16 +100,37 @@ class Launcher:
                 child.events.append(event)
 
     async def _relay_stderr(self, child: Child) -> None:
-        async for line in child.proc.stderr:
+        async for line in lines(child.proc.stderr):
             self._say(f"[{child.name}] {line.decode(errors='replace').rstrip()}")
 
     async def _watch(self, child: Child) -> None:
         await asyncio.gather(self._read_events(child), self._relay_stderr(child))
         code = await child.proc.wait()
-        if code != 0 and not self._stop.is_set():
-            self.failed.append((child.name, code))
+        if code == 0 or self._stop.is_set():
+            return
+        self.failed.append((child.name, code))
+        if code == EXIT_START_TIMEOUT:
+            # The others are at their own start barriers: let each one report whom it
+            # missed (bounded), then stop the rest.
+            self._say(f"launcher: {child.name} gave up at the start barrier")
+            await self._collect_start_reports()
+        else:
             self._say(f"launcher: {child.name} exited with code {code}; stopping the run")
-            self._stop.set()
+        self._stop.set()
+
+    async def _collect_start_reports(self) -> None:
+        def settled() -> bool:
+            return all(c.proc.returncode is not None
+                       or any(e.get("event") == "started" for e in c.events)
+                       for c in self.children if c.name != "observer")
+
+        deadline = time.perf_counter() + self.opts.start_timeout + REPORT_GRACE_S
+        while not settled() and time.perf_counter() < deadline:
+            await asyncio.sleep(0.05)
+        for c in self.children:
+            if c.proc.returncode is not None and c.proc.returncode != 0 and c.name not in (
+                    n for n, _ in self.failed):
+                self.failed.append((c.name, c.proc.returncode))
 
     def _say(self, text: str) -> None:
         print(text, file=sys.stderr, flush=True)
@@ -267,6 +293,26 @@ class Launcher:
         if summary is None:
             return EXIT_REACHED
         return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED
+
+
+async def lines(stream: asyncio.StreamReader):
+    """The lines of a child's pipe, of any length: a line over MAX_LINE bytes is cut there
+    (the rest of it is skipped), never an error."""
+    pending, skipping = b"", False
+    while chunk := await stream.read(1 << 16):
+        pending += chunk
+        *complete, pending = pending.split(b"\n")
+        for line in complete:
+            if skipping:                 # the tail of a line already cut
+                skipping = False
+                continue
+            yield line[:MAX_LINE]
+        if len(pending) > MAX_LINE:
+            if not skipping:
+                yield pending[:MAX_LINE]
+            pending, skipping = b"", True
+    if pending and not skipping:
+        yield pending[:MAX_LINE]
 
 
 def _signal_group(pid: int, sig: int) -> None:

@@ -16,12 +16,12 @@ from itertools import groupby
 
 import numpy as np
 
-from agentd import rk4
-from agentd.closed_loop import EXCHANGES
-from agentd.control import Gains, first_order_law, second_order_law
-from agentd.expr import compile_vector
-from agentd.plant import plant_derivative
-from agentd.topology import Topology
+from agentd.core import rk4
+from agentd.core.control import GAIN_NAMES, Gains, first_order_law, second_order_law
+from agentd.core.expr import compile_vector
+from agentd.core.plant import plant_derivative
+from agentd.core.schedule import EXCHANGES
+from agentd.core.spec import Topology
 
 
 @dataclass
@@ -74,7 +74,7 @@ def _groups(topo: Topology, order_: list[int]) -> list[_Group]:
             regressors.append((slice(lo, hi), compile_vector(texts, variables, "numpy")))
             lo = hi
         gains = Gains(*(np.array([getattr(a.controller.gains, f) for a in agents])
-                        for f in ("rho", "nu", "gamma", "lam")))
+                        for f in GAIN_NAMES))
         stop = start + len(agents)
         groups.append(_Group(
             slice(start, stop), n_params, regressors, np.array([a.plant.b for a in agents]),

@@ -9,7 +9,7 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from agentd.vec import dot
+from agentd.core.vector import dot
 
 
 @dataclass(frozen=True)

@@ -15,11 +15,9 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from agentd.topology import Topology
-from agentd.wire import TelemetryBatch
-
-SIGNALS = {"x": "x", "v": "v", "z": "z", "s": "s", "zeta": "zeta", "n_zeta": "N_zeta",
-           "u": "u"}
+from agentd.core.control import signals_of
+from agentd.core.samples import TelemetryBatch
+from agentd.core.spec import Topology
 
 
 def theta_paths(agent_id: str, n_params: int) -> list[str]:
@@ -30,7 +28,7 @@ def theta_paths(agent_id: str, n_params: int) -> list[str]:
 
 def signal_paths(topo: Topology, agent_id: str) -> list[str]:
     """Every per-step entity of one agent (what a complete recording must hold)."""
-    names = [n for n in SIGNALS.values() if topo.settings.order == 2 or n not in ("v", "s")]
+    names = [sig.entity for sig in signals_of(topo.settings.order)]
     n_params = topo.agent(agent_id).controller.n_params
     return [f"{n}/{agent_id}" for n in names] + theta_paths(agent_id, n_params)
 
@@ -73,11 +71,9 @@ def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) ->
     index = [rr.TimeColumn("sim_time", duration=np.frombuffer(cols["t"], dtype=np.float64)),
              rr.TimeColumn("step", sequence=np.arange(batch.first, batch.first + batch.count))]
     written = 0
-    for field, name in SIGNALS.items():
-        if topo.settings.order == 1 and name in ("v", "s"):
-            continue
-        rec.send_columns(f"{name}/{batch.agent}", indexes=index,
-                         columns=rr.Scalars.columns(scalars=np.frombuffer(cols[field])))
+    for sig in signals_of(topo.settings.order):
+        rec.send_columns(f"{sig.entity}/{batch.agent}", indexes=index,
+                         columns=rr.Scalars.columns(scalars=np.frombuffer(cols[sig.name])))
         written += batch.count
     theta = np.frombuffer(batch.theta_hat, dtype=np.float64).reshape(batch.count, -1)
     for k, path in enumerate(theta_paths(batch.agent, batch.n_params)):
@@ -90,7 +86,7 @@ def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) ->
 
 
 def record_trajectory(path: str, traj) -> int:
-    """Record a centralised trajectory (agentd.reference.Trajectory) with the same layout."""
+    """Record a centralised trajectory (agentd.core.reference.Trajectory), same layout."""
     topo = traj.topology
     rec = open_recording(path, topo, f"simulate-{topo.name}")
     written = 0

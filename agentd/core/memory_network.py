@@ -1,0 +1,118 @@
+"""N agent nodes exchanging stage values in memory: the centralised reference solver's
+transport, and a test bed that can reorder, delay, duplicate and lose messages.
+
+Lost messages are recovered the way the runtime recovers them: a node that cannot advance
+asks the sender's served window for the value it misses (`AgentNode.served`). All faults are
+drawn from a seeded random.Random, so a faulty run is reproducible.
+"""
+
+from __future__ import annotations
+
+import random
+from dataclasses import dataclass
+
+from agentd.core.node import AgentNode, StageValue
+from agentd.core.schedule import tag_of
+
+
+@dataclass(frozen=True)
+class Faults:
+    """Per message probabilities; `delay` holds a message back up to `max_delay` rounds."""
+
+    reorder: bool = False
+    delay: float = 0.0
+    max_delay: int = 5
+    duplicate: float = 0.0
+    lose: float = 0.0        # dropped in transit, recovered from the sender's window
+    seed: int = 0
+
+
+class Deadlock(RuntimeError):
+    pass
+
+
+@dataclass
+class Traffic:
+    sent: int = 0
+    delivered: int = 0
+    lost: int = 0
+    recovered: int = 0
+
+
+class MemoryNetwork:
+    def __init__(self, nodes: dict[str, AgentNode], faults: Faults | None = None) -> None:
+        self.nodes = nodes
+        self.faults = faults
+        self.rng = random.Random(faults.seed if faults else 0)
+        self.listeners: dict[str, list[str]] = {i: [] for i in nodes}
+        for i, node in nodes.items():
+            for j in node.neighbours:
+                self.listeners[j].append(i)
+        self.in_flight: list[tuple[int, str, str, StageValue]] = []   # (due round, from, to)
+        self.round = 0
+        self.traffic = Traffic()
+
+    def _send(self, sender: str, value: StageValue) -> None:
+        f = self.faults
+        for receiver in self.listeners[sender]:
+            self.traffic.sent += 1
+            if f is None:
+                self.nodes[receiver].deliver(sender, value)
+                self.traffic.delivered += 1
+                continue
+            if self.rng.random() < f.lose:
+                self.traffic.lost += 1
+                continue
+            copies = 2 if self.rng.random() < f.duplicate else 1
+            for _ in range(copies):
+                due = self.round + (self.rng.randint(1, f.max_delay)
+                                    if self.rng.random() < f.delay else 0)
+                self.in_flight.append((due, sender, receiver, value))
+
+    def _deliver_due(self) -> bool:
+        if not self.in_flight:
+            return False
+        if self.faults and self.faults.reorder:
+            self.rng.shuffle(self.in_flight)
+        due = [m for m in self.in_flight if m[0] <= self.round]
+        self.in_flight = [m for m in self.in_flight if m[0] > self.round]
+        for _, sender, receiver, value in due:
+            self.nodes[receiver].deliver(sender, value)
+            self.traffic.delivered += 1
+        return bool(due)
+
+    def _recover(self) -> bool:
+        """Every blocked node asks the neighbour it waits for (as the runtime's query)."""
+        got = False
+        for node in self.nodes.values():
+            j = node.missing()
+            if j is None:
+                continue
+            value = self.nodes[j].served(node.tag)
+            if value is not None and tag_of(value.step, value.stage) == node.tag:
+                node.deliver(j, value)
+                self.traffic.recovered += 1
+                got = True
+        return got
+
+    def run(self) -> None:
+        """Drive every node to its end; Deadlock if no message or recovery can help."""
+        nodes = list(self.nodes.items())
+        while True:
+            progressed = False
+            for i, node in nodes:
+                before = node.tag
+                for value in node.poll():
+                    self._send(i, value)
+                progressed |= node.tag != before
+            if all(node.finished for _, node in nodes):
+                return
+            self.round += 1
+            if progressed or self._deliver_due():
+                continue
+            if self.in_flight:
+                continue                       # delayed messages still to come
+            if not self._recover():
+                raise Deadlock(f"no node can advance at round {self.round}: "
+                               + ", ".join(f"{i} at tag {n.tag} waits for {n.missing()}"
+                                           for i, n in nodes if not n.finished))

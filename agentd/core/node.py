@@ -1,0 +1,220 @@
+"""One agent's lockstep as a pure state machine (sans-I/O): the node every runner drives.
+
+A runner (the centralised reference solver, the in-memory test network, the Zenoh agent
+process) repeats: publish what `outgoing()` hands out, `deliver()` the in-neighbours' stage
+values as they arrive, `advance()` once `missing()` is None, and take the telemetry batches
+it produced. The node never blocks, never does I/O and never reads a clock: given the same
+deliveries it computes the same floats in the same order, whichever runner drives it.
+
+The node also keeps a bounded window of its own recent stage values (`served`), which a
+neighbour that lost one may ask for, and its complete state round-trips bit for bit through
+`snapshot()` / `restore()` (plain data: ints, floats, strings, lists, dicts).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import NamedTuple
+
+from agentd.core.closed_loop import build_integrator
+from agentd.core.samples import SampleLog, TelemetryBatch
+from agentd.core.schedule import EXCHANGES, STAGES, final_tag, tag_of
+from agentd.core.spec import AgentSpec, RunSettings, Topology
+
+# Why a delivered stage value was dropped: a fixed set, never text chosen by a sender.
+DROP_REASONS = ("stale tag", "tag too far ahead", "duplicate tag", "unknown sender")
+SNAPSHOT_VERSION = 1
+
+
+class StageValue(NamedTuple):
+    step: int
+    stage: int
+    x: float
+    v: float
+
+
+class AgentNode:
+    def __init__(self, spec: AgentSpec, in_neighbours: Sequence[tuple[str, float]],
+                 settings: RunSettings, *, max_lead_steps: int = 64,
+                 window_steps: int = 64) -> None:
+        self.id = spec.id
+        self.settings = settings
+        self.neighbours = tuple(j for j, _ in in_neighbours)
+        self.integrator = build_integrator(spec, [w for _, w in in_neighbours], settings.dt)
+        self.n_params = spec.controller.n_params
+        self.log = SampleLog(settings.order, self.n_params)
+        self.final = final_tag(settings.n_steps)
+        self.max_lead = max_lead_steps * STAGES
+        self.window_size = window_steps * STAGES + 1
+        self._mask = EXCHANGES[settings.coupling]
+        self.tag = 0                       # the point to evaluate next
+        self.dropped = 0
+        self.drop_reasons = dict.fromkeys(DROP_REASONS, 0)
+        self._sent = -1                    # last tag whose own value was handed out
+        self._inbox: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
+                                                                  self.neighbours}
+        self._held: tuple[list[float], list[float]] = ([], [])
+        self._window: list[StageValue | None] = [None] * self.window_size
+        self._batch_first = 0              # sample index where the current batch starts
+        self._batches: list[TelemetryBatch] = []
+
+    # -- the lockstep ----------------------------------------------------------------------
+    @property
+    def finished(self) -> bool:
+        return self.tag > self.final
+
+    def _exchanges(self, tag: int) -> bool:
+        return tag == self.final or self._mask[tag % STAGES]
+
+    def outgoing(self) -> StageValue | None:
+        """The own stage value of the current point, once, if the point exchanges."""
+        tag = self.tag
+        if tag <= self._sent or tag > self.final or not self._exchanges(tag):
+            return None
+        self._sent = tag
+        x, v = self.integrator.stage_output()
+        value = StageValue(*divmod(tag, STAGES), x, v)
+        self._window[tag % self.window_size] = value
+        return value
+
+    def deliver(self, sender: str, value: StageValue) -> str | None:
+        """Take an in-neighbour's stage value; returns the drop reason if it is not used."""
+        slot = self._inbox.get(sender)
+        if slot is None:
+            return self._drop("unknown sender")
+        tag = tag_of(value.step, value.stage)
+        if tag < self.tag:
+            return self._drop("stale tag")
+        if tag > self.tag + self.max_lead:
+            return self._drop("tag too far ahead")
+        if tag in slot:
+            return self._drop("duplicate tag")
+        slot[tag] = (value.x, value.v)
+        return None
+
+    def refuse(self, reason: str) -> None:
+        """Count a message the runner could not decode; `reason` comes from the runner's
+        own fixed set (agentd.formats.wire.WIRE_REASONS), never from a sender."""
+        self._drop(reason)
+
+    def _drop(self, reason: str) -> str:
+        self.dropped += 1
+        self.drop_reasons[reason] = self.drop_reasons.get(reason, 0) + 1
+        return reason
+
+    def missing(self) -> str | None:
+        """The first in-neighbour whose value the current point still needs, if any."""
+        tag = self.tag
+        if tag > self.final or not self._exchanges(tag):
+            return None
+        for j in self.neighbours:
+            if tag not in self._inbox[j]:
+                return j
+        return None
+
+    def advance(self) -> None:
+        """Evaluate the current point (every needed value is in) and move to the next."""
+        tag = self.tag
+        if self._exchanges(tag):
+            if self._sent < tag:
+                raise RuntimeError("advance() before the own stage value was handed out")
+            xs, vs = [], []
+            for j in self.neighbours:
+                x, v = self._inbox[j].pop(tag)
+                xs.append(x)
+                vs.append(v)
+            self._held = (xs, vs)
+        integ = self.integrator
+        last = tag == self.final
+        y_n = integ.y
+        signals = integ.advance(*self._held, integrate=not last)
+        if tag % STAGES == 0:
+            self.log.append((tag // STAGES) * self.settings.dt, y_n, signals)
+            if len(self.log) == self.settings.telemetry_batch or last:
+                self._batches.append(self.log.cut(self.id, self._batch_first, last,
+                                                  self.dropped))
+                self._batch_first = tag // STAGES + 1
+        self.tag = tag + 1
+
+    def poll(self) -> list[StageValue]:
+        """Advance as far as the delivered values allow; the own values to publish."""
+        out = []
+        while self.tag <= self.final:
+            value = self.outgoing()
+            if value is not None:
+                out.append(value)
+            if self.missing() is not None:
+                break
+            self.advance()
+        return out
+
+    @property
+    def batches_ready(self) -> bool:
+        return bool(self._batches)
+
+    def take_batches(self) -> list[TelemetryBatch]:
+        batches, self._batches = self._batches, []
+        return batches
+
+    def served(self, tag: int) -> StageValue | None:
+        """The own stage value of `tag` if it is still in the window (for recovery)."""
+        value = self._window[tag % self.window_size]
+        if value is None or tag_of(value.step, value.stage) != tag:
+            return None
+        return value
+
+    @property
+    def step(self) -> int:
+        return self.tag // STAGES
+
+    @property
+    def state(self) -> list[float]:
+        return list(self.integrator.y)
+
+    # -- snapshot / restore ----------------------------------------------------------------
+    def snapshot(self) -> dict:
+        """The node's complete state as plain data (restore() gives back the same node)."""
+        log = self.log
+        return {
+            "version": SNAPSHOT_VERSION, "id": self.id, "tag": self.tag, "sent": self._sent,
+            "integrator": self.integrator.snapshot(),
+            "inbox": {j: [[t, x, v] for t, (x, v) in sorted(slot.items())]
+                      for j, slot in self._inbox.items()},
+            "held": [list(self._held[0]), list(self._held[1])],
+            "window": [list(w) for w in self._window if w is not None],
+            "log": {k: list(c) for k, c in log.columns.items()},
+            "log_theta_hat": list(log.theta_hat),
+            "batch_first": self._batch_first,
+            "dropped": self.dropped, "drop_reasons": dict(self.drop_reasons),
+        }
+
+    def restore(self, snap: dict) -> None:
+        if snap.get("version") != SNAPSHOT_VERSION or snap.get("id") != self.id:
+            raise ValueError(f"not a snapshot of agent {self.id!r} (version "
+                             f"{SNAPSHOT_VERSION})")
+        self.tag, self._sent = snap["tag"], snap["sent"]
+        self.integrator.restore(snap["integrator"])
+        self._inbox = {j: {t: (x, v) for t, x, v in snap["inbox"][j]} for j in
+                       self.neighbours}
+        self._held = (list(snap["held"][0]), list(snap["held"][1]))
+        self._window = [None] * self.window_size
+        for step, stage, x, v in snap["window"]:
+            self._window[tag_of(step, stage) % self.window_size] = StageValue(step, stage, x, v)
+        for k, col in self.log.columns.items():
+            del col[:]
+            col.extend(snap["log"][k])
+        del self.log.theta_hat[:]
+        self.log.theta_hat.extend(snap["log_theta_hat"])
+        self._batch_first = snap["batch_first"]
+        self.dropped = snap["dropped"]
+        self.drop_reasons = {**dict.fromkeys(DROP_REASONS, 0), **snap["drop_reasons"]}
+        self._batches = []
+
+
+def build_node(topo: Topology, agent_id: str) -> AgentNode:
+    """The node of one agent of a topology, as every runner builds it. An honest neighbour
+    is never more than N steps ahead (strongly connected lockstep), so the lead bound and the
+    served window are N + 1 steps (at least 64)."""
+    steps = max(64, len(topo.agents) + 1)
+    return AgentNode(topo.agent(agent_id), topo.graph.in_neighbours(agent_id), topo.settings,
+                     max_lead_steps=steps, window_steps=steps)

@@ -1,0 +1,77 @@
+"""Per-step samples of one agent's signals, in columns, and the telemetry batches they are cut
+into (what the wire carries and the recording holds).
+
+Sample n is taken at t_n = n dt from the state y_n and the stage-0 evaluation of the law.
+Batch k holds samples k*size .. min((k+1)*size, n_steps+1) - 1.
+"""
+
+from __future__ import annotations
+
+from array import array
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+from agentd.core.control import SIGNAL_NAMES, Signals
+
+COLUMNS = ("t", *SIGNAL_NAMES)
+"""Scalar columns of every sample (first-order agents carry v = 0 and s = z)."""
+
+
+@dataclass
+class TelemetryBatch:
+    agent: str
+    first: int                  # step index of the first sample
+    count: int
+    n_params: int
+    final: bool                 # the batch holding sample n_steps
+    dropped: int                # stage messages this agent has dropped so far
+    columns: dict[str, array]   # COLUMNS, each `count` values
+    theta_hat: array            # count * n_params values, row-major
+
+
+def batch_count(n_steps: int, size: int) -> int:
+    """Batches per agent in a run of n_steps steps (n_steps + 1 samples)."""
+    return -(-(n_steps + 1) // size)
+
+
+def batch_index(first: int, size: int) -> int | None:
+    """Index of the batch starting at sample `first`; None if no batch starts there."""
+    return None if first % size else first // size
+
+
+class SampleLog:
+    def __init__(self, order: int, n_params: int) -> None:
+        self.order, self.n_params = order, n_params
+        self.columns: dict[str, array] = {f: array("d") for f in COLUMNS}
+        self.theta_hat = array("d")   # n_params entries per sample, row-major
+
+    def __len__(self) -> int:
+        return len(self.columns["t"])
+
+    def append(self, t: float, y: Sequence[float], sig: Signals) -> None:
+        split = self.order
+        c = self.columns
+        c["t"].append(t)
+        c["x"].append(y[0])
+        c["v"].append(y[1] if split == 2 else 0.0)
+        c["z"].append(sig.z)
+        c["s"].append(sig.s)
+        c["zeta"].append(y[-1])
+        c["n_zeta"].append(sig.n_zeta)
+        c["u"].append(sig.u)
+        self.theta_hat.extend(y[split + 1:-1])
+
+    def extend(self, batch: TelemetryBatch) -> None:
+        for name in COLUMNS:
+            self.columns[name].extend(batch.columns[name])
+        self.theta_hat.extend(batch.theta_hat)
+
+    def cut(self, agent: str, first: int, final: bool, dropped: int) -> TelemetryBatch:
+        """The samples so far as one batch; the log is empty afterwards."""
+        batch = TelemetryBatch(agent, first, len(self), self.n_params, final, dropped,
+                               {k: array("d", v) for k, v in self.columns.items()},
+                               array("d", self.theta_hat))
+        for col in self.columns.values():
+            del col[:]
+        del self.theta_hat[:]
+        return batch

@@ -1,0 +1,59 @@
+"""A run's specification as plain data: agents (plant, controller, initial state), the graph
+and the run settings. Built by agentd.formats.topology from a file, or by code; every runner
+takes it as it is. No file format, no I/O."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from agentd.core.control import ControllerSpec
+from agentd.core.graph import Graph, consensus_point
+from agentd.core.plant import PlantParams
+
+COUPLINGS = ("exact", "hold")
+
+
+@dataclass(frozen=True)
+class AgentSpec:
+    id: str
+    x0: float
+    v0: float
+    plant: PlantParams          # hidden parameters: only the simulated plant gets these
+    controller: ControllerSpec  # what the controller may know
+    phi_text: tuple[str, ...]
+
+
+@dataclass(frozen=True)
+class RunSettings:
+    order: int
+    dt: float
+    t_end: float
+    tolerance: float
+    coupling: str = "exact"
+    telemetry_batch: int = 100
+
+    @property
+    def n_steps(self) -> int:
+        return round(self.t_end / self.dt)
+
+
+@dataclass(frozen=True)
+class Topology:
+    """The whole run: where it came from (`path`, for messages), its name, settings, agents
+    and graph."""
+
+    path: str
+    name: str
+    settings: RunSettings
+    agents: tuple[AgentSpec, ...]
+    graph: Graph
+
+    def agent(self, agent_id: str) -> AgentSpec:
+        for a in self.agents:
+            if a.id == agent_id:
+                return a
+        raise KeyError(agent_id)
+
+    def predicted_consensus(self) -> float:
+        return consensus_point(self.graph, [a.controller.xbar for a in self.agents],
+                               [a.controller.gains.rho for a in self.agents])

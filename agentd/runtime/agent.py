@@ -1,0 +1,330 @@
+"""One agent as its own asyncio process with its own Zenoh session: a Zenoh driver of one
+agentd.core.node.AgentNode.
+
+Protocol (README "Distributed execution"): declare subscriptions to the in-neighbours' stage
+keys, then the `alive` token; wait until in- and out-neighbours (and the observer, when
+recording) are alive; then drive the node: publish its stage values, deliver the
+in-neighbours' values, advance. After the last sample, declare `done` and stay until every
+out-neighbour is done and the observer has recorded this agent. Events go to stdout as JSON
+lines.
+
+Threads: the asyncio loop is the control plane (liveliness, signals, queries, progress,
+watchdog); the lockstep runs in one worker thread that blocks on Zenoh ring channels, so no
+Python code runs on Zenoh's threads and nothing a peer sends can block Zenoh's receive path
+(a ring keeps the newest values and never waits). A value lost in a ring or on a link is
+fetched from the sender's served window. The control plane wakes a blocked worker with a
+session-local put.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import resource
+import time
+from dataclasses import dataclass
+
+import zenoh
+
+from agentd.core.closed_loop import NonFiniteState
+from agentd.core.node import AgentNode, build_node
+from agentd.core.schedule import STAGES
+from agentd.core.spec import Topology
+from agentd.formats import wire
+from agentd.runtime.lifecycle import emit, run_process, run_thread, say
+from agentd.runtime.presence import Presence
+from agentd.runtime.served import BatchHistory, serve_queries
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
+
+EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
+RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
+WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
+RECOVERY_AFTER_S = 0.2        # waiting this long for one value: ask the sender's window
+FETCH_TIMEOUT_S = 1.0
+
+
+class NeighbourLost(RuntimeError):
+    pass
+
+
+class StartTimeout(RuntimeError):
+    pass
+
+
+@dataclass(frozen=True)
+class AgentOptions:
+    run_id: str
+    record: bool                 # an observer takes part: wait for it at start and end
+    start_timeout: float = 30.0
+    stall_timeout: float = 30.0  # longest wait for one stage value once running
+    end_timeout: float = 30.0
+    progress_interval: float = 0.5
+    drop_fraction: float = 0.0   # testing only: discard this share of received stage values
+
+
+class Agent:
+    def __init__(self, topo: Topology, agent_id: str, opts: AgentOptions,
+                 net: NetworkOptions) -> None:
+        self.topo, self.id, self.opts, self.net = topo, agent_id, opts, net
+        self.node: AgentNode = build_node(topo, agent_id)
+        self.in_nbrs = self.node.neighbours
+        self.out_nbrs = topo.graph.out_neighbours(agent_id)
+        self.history = BatchHistory()
+        self.recovered = 0               # stage values fetched from a sender's window
+        self._failure: BaseException | None = None
+        self._recover_due = False
+        self._discard = _Discarder(opts.drop_fraction, agent_id)
+
+    # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
+    def _open(self, stack: contextlib.ExitStack, loop: asyncio.AbstractEventLoop) -> None:
+        run, me = self.opts.run_id, self.id
+        self.session = open_session(self.net)
+        stack.callback(self.session.close)
+        declared = []
+        self._rings = {}
+        for j in self.in_nbrs:
+            self._rings[j] = self.session.declare_subscriber(
+                wire.stage_key(run, j), zenoh.handlers.RingChannel(RING_CAPACITY))
+            declared.append(self._rings[j])
+        self.stage_pub = self.session.declare_publisher(
+            wire.stage_key(run, me), express=False,
+            congestion_control=zenoh.CongestionControl.BLOCK,
+            reliability=zenoh.Reliability.RELIABLE)
+        # Telemetry never blocks the agent: a full queue drops, the observer asks again.
+        self.telemetry_pub = self.session.declare_publisher(
+            wire.telemetry_key(run, me), congestion_control=zenoh.CongestionControl.DROP,
+            reliability=zenoh.Reliability.RELIABLE)
+        self.window_q = self.session.declare_queryable(
+            wire.window_key(run, me) + "/**", zenoh.handlers.RingChannel(64))
+        self.history_q = self.session.declare_queryable(
+            wire.history_key(run, me) + "/**", zenoh.handlers.RingChannel(64))
+        declared += [self.stage_pub, self.telemetry_pub, self.window_q, self.history_q]
+        keys = [wire.alive_key(run, j) for j in self.in_nbrs]
+        keys += [wire.alive_key(run, j) for j in self.out_nbrs]
+        keys += [wire.done_key(run, j) for j in self.out_nbrs]
+        if self.opts.record:
+            keys += [wire.observer_alive_key(run), wire.recorded_key(run, me)]
+        in_alive = {wire.alive_key(run, j): j for j in self.in_nbrs}
+
+        def on_change(key: str, alive: bool) -> None:
+            if not alive and key in in_alive and self._running:
+                self._abort(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
+
+        self._running = False
+        self.presence = Presence(self.session, loop, keys, on_change)
+        tokens = [self.session.liveliness().declare_token(wire.alive_key(run, me))]
+        self._tokens = tokens
+        stack.callback(lambda: [e.undeclare() for e in reversed(declared + tokens)])
+        stack.callback(self.presence.close)
+
+    def _abort(self, error: BaseException) -> None:
+        """Stop the lockstep thread (from the control plane)."""
+        if self._failure is None:
+            self._failure = error
+        self._wake_all()
+
+    def _wake_all(self) -> None:
+        for j in self.in_nbrs:
+            self._wake(j)
+
+    def _wake(self, j: str) -> None:
+        self.session.put(wire.stage_key(self.opts.run_id, j), WAKE,
+                         allowed_destination=zenoh.Locality.SESSION_LOCAL)
+
+    def _serve(self) -> None:
+        serve_queries(self.window_q, self._window_replies)
+        serve_queries(self.history_q, self.history.replies)
+
+    def _window_replies(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
+        first, count = wire.window_request(query.parameters)
+        base = wire.window_key(self.opts.run_id, self.id)
+        out = []
+        for tag in range(first, first + count):
+            value = self.node.served(tag)
+            if value is not None:
+                out.append((f"{base}/{tag}", wire.encode_stage(self.id, *value)))
+        return out
+
+    # -- phases --------------------------------------------------------------------------
+    def _required_at_start(self) -> dict[str, str]:
+        run = self.opts.run_id
+        need = {wire.alive_key(run, j): f"agent {j}" for j in self.in_nbrs}
+        need.update({wire.alive_key(run, j): f"agent {j}" for j in self.out_nbrs})
+        if self.opts.record:
+            need[wire.observer_alive_key(run)] = "observer"
+        return need
+
+    async def _start_barrier(self) -> None:
+        need = self._required_at_start()
+        ok = await self.presence.wait_until(lambda: need.keys() <= self.presence.present,
+                                            self.opts.start_timeout, poll=self._serve)
+        if not ok:
+            missing = sorted(v for k, v in need.items() if k not in self.presence.present)
+            raise StartTimeout(f"agent {self.id}: after {self.opts.start_timeout:g} s still "
+                               f"missing: {', '.join(missing)} (run {self.opts.run_id}, "
+                               f"connect {list(self.net.connect) or 'from config'})")
+
+    def _publish_batches(self) -> None:
+        for batch in self.node.take_batches():
+            payload = wire.encode_telemetry(batch)
+            index = batch.first // self.topo.settings.telemetry_batch
+            self.history.add(index, wire.batch_key(self.opts.run_id, self.id, index), payload)
+            self.telemetry_pub.put(payload)
+
+    def _lockstep(self) -> None:
+        """The lockstep loop (worker thread): drive the node until its last point."""
+        node, me, rings = self.node, self.id, self._rings
+        put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
+        discard = self._discard
+        while not node.finished:
+            value = node.outgoing()
+            if value is not None:
+                put(encode(me, value.step, value.stage, value.x, value.v))
+            j = node.missing()
+            while j is not None:
+                payload = rings[j].recv().payload.to_bytes()
+                if self._failure is not None:
+                    raise self._failure
+                if payload == WAKE:
+                    if self._recover_due:
+                        self._recover_due = False
+                        self._fetch(j, node.tag)
+                elif not discard(payload):
+                    try:
+                        node.deliver(j, decode(payload, j))
+                    except wire.WireError as exc:
+                        node.refuse(exc.reason)
+                j = node.missing()
+            node.advance()
+            if node.batches_ready:
+                self._publish_batches()
+
+    def _fetch(self, j: str, tag: int) -> None:
+        """Ask in-neighbour j's served window for the values from `tag` on (lockstep thread)."""
+        replies = self.session.get(
+            f"{wire.window_key(self.opts.run_id, j)}/**?{wire.window_parameters(tag, STAGES)}",
+            consolidation=zenoh.ConsolidationMode.NONE, timeout=FETCH_TIMEOUT_S)
+        for reply in replies:
+            if reply.ok is None:
+                continue
+            try:
+                value = wire.decode_stage(reply.ok.payload.to_bytes(), j)
+            except wire.WireError as exc:
+                self.node.refuse(exc.reason)
+                continue
+            if self.node.deliver(j, value) is None:
+                self.recovered += 1
+
+    async def _watch(self) -> None:
+        """Progress, recovery nudges and the stall watchdog, while the lockstep runs."""
+        loop = asyncio.get_running_loop()
+        node, opts = self.node, self.opts
+        last_tag, since, nudged = -1, loop.time(), loop.time()
+        next_progress = loop.time()
+        while True:
+            await asyncio.sleep(0.01)
+            self._serve()
+            now = loop.time()
+            if now >= next_progress:
+                emit("progress", id=self.id, step=node.step, steps=self.topo.settings.n_steps)
+                next_progress = now + opts.progress_interval
+            tag = node.tag
+            if tag != last_tag:
+                last_tag, since, nudged = tag, now, now
+            elif now - since > opts.stall_timeout:
+                step, stage = divmod(tag, STAGES)
+                self._abort(NeighbourLost(
+                    f"no stage value from {node.missing()!r} for step {step} stage "
+                    f"{stage} within {opts.stall_timeout:g} s"))
+                return
+            elif now - nudged > RECOVERY_AFTER_S and (j := node.missing()) is not None:
+                nudged = now
+                self._recover_due = True
+                self._wake(j)
+
+    async def _integrate(self) -> None:
+        self._running = True
+        try:
+            async with asyncio.TaskGroup() as tg:
+                watch = tg.create_task(self._watch())
+                try:
+                    await run_thread(self._lockstep, f"lockstep-{self.id}",
+                                     stop=lambda: self._abort(NeighbourLost("stopped")))
+                finally:
+                    watch.cancel()
+        except BaseExceptionGroup as group:
+            raise group.exceptions[0] from None
+        finally:
+            self._running = False
+
+    async def _finish(self) -> bool:
+        run = self.opts.run_id
+        self._tokens.append(self.session.liveliness().declare_token(wire.done_key(run, self.id)))
+        p = self.presence
+
+        def released() -> bool:
+            for j in self.out_nbrs:
+                if wire.done_key(run, j) not in p.present and wire.alive_key(run, j) in p.present:
+                    return False
+            if self.opts.record:
+                obs = wire.observer_alive_key(run) in p.present
+                if obs and wire.recorded_key(run, self.id) not in p.present:
+                    return False
+            return True
+
+        return await p.wait_until(released, self.opts.end_timeout, poll=self._serve)
+
+    async def run(self) -> int:
+        loop = asyncio.get_running_loop()
+        t0, cpu0 = time.perf_counter(), time.process_time()
+        with contextlib.ExitStack() as stack:
+            self._open(stack, loop)
+            try:
+                await self._start_barrier()
+                t_start, cpu_start = time.perf_counter(), time.process_time()
+                emit("started", id=self.id, barrier_s=t_start - t0)
+                await self._integrate()
+                t_run = time.perf_counter() - t_start
+                run_cpu = time.process_time() - cpu_start
+                released = await self._finish()
+            except StartTimeout as exc:
+                say(str(exc))
+                return EXIT_START_TIMEOUT
+            except NeighbourLost as exc:
+                say(f"agent {self.id}: run failed: {exc}")
+                return EXIT_RUN_FAILED
+            except NonFiniteState as exc:
+                say(f"agent {self.id}: {exc}")
+                emit("non_finite", id=self.id, step=exc.step, t=exc.t)
+                return EXIT_RUN_FAILED
+        if not released:
+            say(f"agent {self.id}: end not confirmed within {self.opts.end_timeout:g} s "
+                "(out-neighbours not done or observer did not confirm)")
+        node = self.node
+        emit("result", id=self.id, state=node.state, steps=node.integrator.step,
+             dropped=node.dropped, drop_reasons=node.drop_reasons,
+             recovered=self.recovered, discarded=self._discard.count,
+             run_s=t_run, run_cpu_s=run_cpu, cpu_s=time.process_time() - cpu0,
+             rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
+        return EXIT_OK if released else EXIT_END_TIMEOUT
+
+
+class _Discarder:
+    """Testing aid: discards a fixed, reproducible share of received stage values, as a
+    lossy link or an overflowing buffer would, so that recovery is exercised."""
+
+    def __init__(self, fraction: float, seed: str) -> None:
+        import random
+        self.fraction, self.count = fraction, 0
+        self._rng = random.Random(seed)
+
+    def __call__(self, payload: bytes) -> bool:
+        if self.fraction <= 0.0 or self._rng.random() >= self.fraction:
+            return False
+        self.count += 1
+        return True
+
+
+def main(topo: Topology, agent_id: str, opts: AgentOptions, net: NetworkOptions) -> int:
+    return run_process(lambda: Agent(topo, agent_id, opts, net).run(),
+                       f"agent {agent_id}: stopped by signal")

@@ -1,0 +1,136 @@
+"""Process lifecycle shared by the agent and observer processes: the asyncio entry point,
+signals, parent death, a worker thread owned by a task, and output that never raises.
+
+Every path ends the same way: the main task is cancelled (SIGINT, SIGTERM, the launcher's
+death) or returns, its `with`/`finally` blocks undeclare Zenoh entities and close files, and
+the process exits with a code; no traceback.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import ctypes
+import json
+import os
+import signal
+import sys
+import threading
+from collections.abc import Awaitable, Callable
+
+EXIT_SIGNAL = 130
+PARENT_ENV = "AGENTD_PARENT_PID"   # set by the launcher for its children
+PR_SET_PDEATHSIG = 1
+PARENT_DEATH_SIGNAL = signal.SIGHUP
+
+
+def emit(event: str, **fields: object) -> None:
+    """One JSON event line on stdout (read by the launcher); lost if nobody reads."""
+    try:
+        print(json.dumps({"event": event, **fields}), flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def say(text: str) -> None:
+    """One line for humans on stderr; lost if nobody reads."""
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def _silence_output() -> None:
+    """The reader of our pipes is gone: write nothing more there (no BrokenPipeError)."""
+    devnull = os.open(os.devnull, os.O_WRONLY)
+    for fd in (1, 2):
+        os.dup2(devnull, fd)
+    os.close(devnull)
+
+
+def watch_parent() -> bool:
+    """Ask the kernel for PARENT_DEATH_SIGNAL when the launcher dies (Linux); False if it
+    has died already."""
+    expected = os.environ.get(PARENT_ENV)
+    if expected is None:
+        return True
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        libc.prctl(PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0)
+    except (OSError, AttributeError):
+        pass
+    return str(os.getppid()) == expected
+
+
+def run_process(main: Callable[[], Awaitable[int]], stopped: str) -> int:
+    """Run `main()` in a new event loop. SIGINT/SIGTERM or the parent's death cancel it;
+    then print `stopped` (unless the parent is gone) and give exit code 130."""
+
+    async def runner() -> int:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        orphaned = []
+
+        def parent_died() -> None:
+            orphaned.append(True)
+            _silence_output()
+            task.cancel()
+
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.add_signal_handler(sig, task.cancel)
+        loop.add_signal_handler(PARENT_DEATH_SIGNAL, parent_died)
+        if not watch_parent():
+            parent_died()
+        try:
+            return await main()
+        except asyncio.CancelledError:
+            if not orphaned:
+                say(stopped)
+            return EXIT_SIGNAL
+
+    return asyncio.run(runner())
+
+
+async def run_thread(body: Callable[[], None], name: str, stop: Callable[[], None]) -> None:
+    """Run `body` in a worker thread owned by the calling task. If the task is cancelled,
+    `stop()` asks the body to return, and the task still waits for the thread to end before
+    the cancellation goes on, so nothing outlives its owner. The body's exception is raised
+    here."""
+    loop = asyncio.get_running_loop()
+    finished = loop.create_future()
+    failure: list[BaseException] = []
+
+    def wrapper() -> None:
+        try:
+            body()
+        except BaseException as exc:  # handed to the owner
+            failure.append(exc)
+        finally:
+            try:
+                loop.call_soon_threadsafe(lambda: finished.done() or finished.set_result(None))
+            except RuntimeError:      # the loop is gone (cannot happen while we wait)
+                pass
+
+    thread = threading.Thread(target=wrapper, name=name, daemon=True)
+    thread.start()
+    try:
+        await asyncio.shield(finished)
+    except asyncio.CancelledError:
+        stop()
+        await _wait_through_cancellation(finished, STOP_WAIT_S)
+        raise
+    thread.join()
+    if failure:
+        raise failure[0]
+
+
+STOP_WAIT_S = 5.0   # a worker blocked in Zenoh beyond this is left behind (daemon thread)
+
+
+async def _wait_through_cancellation(future: asyncio.Future, timeout: float) -> None:
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while not future.done() and loop.time() < deadline:
+        try:
+            await asyncio.wait([future], timeout=deadline - loop.time())
+        except asyncio.CancelledError:
+            continue

@@ -1,0 +1,203 @@
+"""The observer: the only process that subscribes with a wildcard. It records every
+telemetry batch of every agent into an .rrd file, in columns, and confirms each agent's
+completeness with a `recorded` liveliness token so agents may close their sessions.
+
+Agents never wait for it during the run (telemetry uses congestion control DROP). Batches
+arrive in a ring channel polled by the control plane (a burst never blocks Zenoh); a batch
+it missed (dropped, evicted, or sent while the observer was paused) is asked for again from
+the agent's history queryable, once a second, until every batch is in.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from dataclasses import dataclass, field
+
+import zenoh
+
+from agentd.core.samples import batch_count, batch_index
+from agentd.core.spec import Topology
+from agentd.formats import recording, wire
+from agentd.runtime.lifecycle import emit, run_process, say
+from agentd.runtime.presence import Presence, post
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
+
+EXIT_OK, EXIT_INCOMPLETE = 0, 6
+RING_CAPACITY = 4096          # telemetry batches held between two polls
+ASK_AGAIN_S = 1.0             # how often missing batches are asked for
+
+
+@dataclass(frozen=True)
+class ObserverOptions:
+    run_id: str
+    path: str
+    flush_interval: float = 1.0
+    end_timeout: float = 60.0    # after all agents are done, longest wait for missing data
+    start_timeout: float = 60.0
+
+
+@dataclass
+class AgentRecord:
+    batches: set[int] = field(default_factory=set)
+    final_state: dict | None = None
+    dropped: int = 0
+    confirmed: bool = False
+    done: bool = False
+
+
+class Observer:
+    def __init__(self, topo: Topology, opts: ObserverOptions, net: NetworkOptions) -> None:
+        self.topo, self.opts, self.net = topo, opts, net
+        s = topo.settings
+        self.expected = batch_count(s.n_steps, s.telemetry_batch)
+        self.agents = {a.id: AgentRecord() for a in topo.agents}
+        self.bad_messages = 0
+        self.scalars = 0
+        self.tokens: list = []
+        self.asked = 0
+        self.closing = False
+
+    def _on_batch(self, payload: bytes) -> None:
+        if self.closing:             # a reply posted before the session closed
+            return
+        try:
+            batch = wire.decode_telemetry(payload)
+        except wire.WireError:
+            self.bad_messages += 1
+            return
+        rec = self.agents.get(batch.agent)
+        k = batch_index(batch.first, self.topo.settings.telemetry_batch)
+        if rec is None or k is None or k >= self.expected:
+            self.bad_messages += 1
+            return
+        if k in rec.batches:
+            return                                  # duplicate (a replay raced the original)
+        rec.batches.add(k)
+        rec.dropped = max(rec.dropped, batch.dropped)
+        if batch.final:
+            c = batch.columns
+            rec.final_state = {"x": c["x"][-1], "v": c["v"][-1], "zeta": c["zeta"][-1],
+                               "theta_hat": list(batch.theta_hat[-batch.n_params:])}
+        self.scalars += recording.log_batch(self.rec, self.topo, batch)
+        self._confirm(batch.agent)
+
+    def _confirm(self, agent_id: str) -> None:
+        rec = self.agents[agent_id]
+        if not rec.confirmed and len(rec.batches) == self.expected:
+            rec.confirmed = True
+            self.tokens.append(self.session.liveliness().declare_token(
+                wire.recorded_key(self.opts.run_id, agent_id)))
+
+    def _on_change(self, key: str, alive: bool) -> None:
+        for agent_id, rec in self.agents.items():
+            if alive and key == wire.done_key(self.opts.run_id, agent_id):
+                rec.done = True
+
+    def _missing_batches(self, rec: AgentRecord) -> list[int]:
+        """Batches that should have arrived: below the newest one seen, or all once done."""
+        if rec.confirmed:
+            return []
+        top = self.expected if rec.done else max(rec.batches, default=-1)
+        return [k for k in range(top) if k not in rec.batches]
+
+    def _ask_again(self) -> None:
+        for agent_id, rec in self.agents.items():
+            missing = self._missing_batches(rec)
+            if not missing:
+                continue
+            self.asked += 1
+            key = wire.history_key(self.opts.run_id, agent_id)
+            self.session.get(
+                f"{key}/**?{wire.history_parameters(missing)}",
+                lambda reply: reply.ok is not None and post(
+                    self.loop, self._on_batch, reply.ok.payload.to_bytes()),
+                consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
+
+    def _drain(self) -> None:
+        while (sample := self.telemetry.try_recv()) is not None:
+            self._on_batch(sample.payload.to_bytes())
+
+    async def _tick(self) -> None:
+        """Record what arrived, flush, ask again for what is missing."""
+        loop = asyncio.get_running_loop()
+        next_flush = next_ask = loop.time()
+        while True:
+            self._drain()
+            now = loop.time()
+            if now >= next_flush:
+                self.rec.flush(timeout_sec=5.0)
+                next_flush = now + self.opts.flush_interval
+            if now >= next_ask:
+                self._ask_again()
+                next_ask = now + ASK_AGAIN_S
+            await asyncio.sleep(0.01)
+
+    async def _observe(self, presence: Presence) -> None:
+        run = self.opts.run_id
+        alive = [wire.alive_key(run, a) for a in self.agents]
+        ok = await presence.wait_until(lambda: set(alive) <= presence.seen,
+                                       self.opts.start_timeout)
+        if not ok:
+            return
+        # Until every agent is recorded completely or has gone away.
+        await presence.wait_until(
+            lambda: all(r.confirmed or wire.alive_key(run, a) not in presence.present
+                        for a, r in self.agents.items()), float("inf"))
+        # Keep `recorded` tokens up until the agents have seen them and left.
+        await presence.wait_until(lambda: not set(alive) & presence.present,
+                                  self.opts.end_timeout)
+
+    async def run(self) -> int:
+        self.loop = asyncio.get_running_loop()
+        run = self.opts.run_id
+        t0 = time.perf_counter()
+        self.rec = recording.open_recording(self.opts.path, self.topo, run)
+        try:
+            with contextlib.ExitStack() as stack:
+                self.session = open_session(self.net)
+                stack.callback(self.session.close)
+                self.telemetry = self.session.declare_subscriber(
+                    wire.telemetry_wildcard(run), zenoh.handlers.RingChannel(RING_CAPACITY))
+                stack.callback(self.telemetry.undeclare)
+                keys = [wire.alive_key(run, a) for a in self.agents]
+                keys += [wire.done_key(run, a) for a in self.agents]
+                presence = Presence(self.session, self.loop, keys, self._on_change)
+                stack.callback(presence.close)
+                stack.callback(lambda: [t.undeclare() for t in self.tokens])
+                self.tokens.append(self.session.liveliness().declare_token(
+                    wire.observer_alive_key(run)))
+                async with asyncio.TaskGroup() as tg:
+                    ticker = tg.create_task(self._tick())
+                    try:
+                        await self._observe(presence)
+                    finally:
+                        ticker.cancel()
+                self._drain()
+                self.closing = True
+        finally:
+            self.closing = True
+            self.rec.flush()
+            self.rec.disconnect()
+            self._report(time.perf_counter() - t0)
+        complete = all(r.confirmed for r in self.agents.values())
+        if not complete:
+            say(f"observer: recording incomplete: {self._missing()}")
+        return EXIT_OK if complete else EXIT_INCOMPLETE
+
+    def _missing(self) -> dict[str, int]:
+        return {a: self.expected - len(r.batches) for a, r in self.agents.items()
+                if not r.confirmed}
+
+    def _report(self, wall: float) -> None:
+        emit("recorded", path=self.opts.path, scalars=self.scalars, wall_s=wall,
+             bad_messages=self.bad_messages, missing_batches=self._missing(),
+             requests=self.asked,
+             agents={a: {"final": r.final_state, "dropped": r.dropped,
+                         "batches": len(r.batches)} for a, r in self.agents.items()})
+
+
+def main(topo: Topology, opts: ObserverOptions, net: NetworkOptions) -> int:
+    return run_process(lambda: Observer(topo, opts, net).run(),
+                       "observer: stopped by signal; recording closed")
