@@ -4,8 +4,10 @@
     python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
     python tools/bench.py --full     # adds the paper's cases end to end, 3 repetitions each
 
-Writes BENCHMARKS.md (tables; the prose sections below the marker line are kept) and
-bench.json. Every figure is the median of the repetitions, with min and max.
+Writes the tables (Markdown) and the raw results (JSON) into --out-dir (default: a new
+temporary directory, printed at the end); BENCHMARKS.md is rewritten only with
+--update-benchmarks-md (its prose below the marker line is kept). Every figure is the
+median of the repetitions, with min and max.
 """
 
 from __future__ import annotations
@@ -25,7 +27,7 @@ from agentd.core import reference, vectorised
 from agentd.core.generate import random_strongly_connected, ring_with_chords
 from agentd.formats import rrd
 from agentd.formats.recording import signal_paths
-from agentd.formats.topology import load, parse, to_toml, with_overrides
+from agentd.formats.topology import Limits, load, parse, to_toml, with_overrides
 
 ROOT = Path(__file__).resolve().parent.parent
 FLOOR = ROOT / "tools" / "floor.py"
@@ -124,9 +126,14 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--quick", action="store_true")
     p.add_argument("--full", action="store_true")
-    p.add_argument("--out", default=str(ROOT / "BENCHMARKS.md"))
-    p.add_argument("--json", default=str(ROOT / "bench.json"))
+    p.add_argument("--out-dir", help="where to write bench.md and bench.json "
+                   "(default: a new temporary directory)")
+    p.add_argument("--json", help="also write the JSON results to this path")
+    p.add_argument("--update-benchmarks-md", action="store_true",
+                   help="rewrite the committed BENCHMARKS.md tables with this run's figures")
     a = p.parse_args()
+    out_dir = Path(a.out_dir or tempfile.mkdtemp(prefix="agentd-bench-"))
+    out_dir.mkdir(parents=True, exist_ok=True)
     reps = 1 if a.quick else 3
     subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"],
                    capture_output=True, check=False)
@@ -186,7 +193,8 @@ def main() -> None:
         cen.append({"solver": "vectorised", "agents": 4,
                     "reps": repeat(reps, lambda: centralised(paper, vectorised))})
         for n, t_end in ((1000, 10.0), (10000, 2.0 if a.quick else 10.0)):
-            topo = parse(random_strongly_connected(n, order=1, degree=3, t_end=t_end, seed=1))
+            topo = parse(random_strongly_connected(n, order=1, degree=3, t_end=t_end, seed=1),
+                         limits=Limits(max_agents=n))
             cen.append({"solver": "vectorised", "agents": n,
                         "reps": repeat(reps, lambda t=topo: centralised(t, vectorised))})
         results["centralised"] = cen
@@ -214,9 +222,17 @@ def main() -> None:
                     reps, lambda o=order, r=rec: launch(PAPER[o], "--record", str(r)))})
 
     results["bench_wall_s"] = time.perf_counter() - t_begin
-    Path(a.json).write_text(json.dumps(results, indent=1, default=str))
-    write_markdown(results, Path(a.out))
-    log(f"done in {results['bench_wall_s']:.0f} s: {a.out}, {a.json}")
+    text = json.dumps(results, indent=1, default=str)
+    written = [out_dir / "bench.json", out_dir / "bench.md"]
+    written[0].write_text(text)
+    write_markdown(results, written[1])
+    if a.json:
+        Path(a.json).write_text(text)
+        written.append(Path(a.json))
+    if a.update_benchmarks_md:
+        write_markdown(results, ROOT / "BENCHMARKS.md")
+        written.append(ROOT / "BENCHMARKS.md")
+    log(f"done in {results['bench_wall_s']:.0f} s: {', '.join(map(str, written))}")
 
 
 def _cpus() -> int:

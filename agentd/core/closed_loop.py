@@ -24,6 +24,7 @@ class NonFiniteState(ArithmeticError):
     def __init__(self, step: int, t: float) -> None:
         super().__init__(f"state became non-finite at step {step} (t = {t:.6g} s)")
         self.step, self.t = step, t
+        self.agent: str | None = None     # set by the node that raised it
 
 
 class AgentDynamics:

@@ -16,13 +16,14 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import NamedTuple
 
-from agentd.core.closed_loop import build_integrator
+from agentd.core.closed_loop import NonFiniteState, build_integrator
 from agentd.core.samples import SampleLog, TelemetryBatch
 from agentd.core.schedule import EXCHANGES, STAGES, final_tag, tag_of
 from agentd.core.spec import AgentSpec, RunSettings, Topology
 
 # Why a delivered stage value was dropped: a fixed set, never text chosen by a sender.
-DROP_REASONS = ("stale tag", "tag too far ahead", "duplicate tag", "unknown sender")
+DROP_REASONS = ("stale tag", "tag too far ahead", "duplicate tag", "unknown sender",
+                "conflicting value")
 SNAPSHOT_VERSION = 1
 
 
@@ -31,6 +32,15 @@ class StageValue(NamedTuple):
     stage: int
     x: float
     v: float
+
+
+class Conflict(NamedTuple):
+    """Two different values for one tag from one sender: a second publisher on its key, or
+    a sender that is not deterministic. Never resolved silently: the run must stop."""
+
+    sender: str
+    step: int
+    stage: int
 
 
 class AgentNode:
@@ -54,6 +64,9 @@ class AgentNode:
         self._inbox: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
                                                                   self.neighbours}
         self._held: tuple[list[float], list[float]] = ([], [])
+        self._used: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
+                                                                 self.neighbours}
+        self.conflict: Conflict | None = None
         self._window: list[StageValue | None] = [None] * self.window_size
         self._batch_first = 0              # sample index where the current batch starts
         self._batches: list[TelemetryBatch] = []
@@ -72,7 +85,11 @@ class AgentNode:
         if tag <= self._sent or tag > self.final or not self._exchanges(tag):
             return None
         self._sent = tag
-        x, v = self.integrator.stage_output()
+        try:
+            x, v = self.integrator.stage_output()
+        except NonFiniteState as exc:
+            exc.agent = self.id
+            raise
         value = StageValue(*divmod(tag, STAGES), x, v)
         self._window[tag % self.window_size] = value
         return value
@@ -83,14 +100,31 @@ class AgentNode:
         if slot is None:
             return self._drop("unknown sender")
         tag = tag_of(value.step, value.stage)
+        pair = (value.x, value.v)
         if tag < self.tag:
+            used = self._used[sender].get(tag)
+            if used is not None and used != pair:
+                return self._conflict(sender, value)
             return self._drop("stale tag")
         if tag > self.tag + self.max_lead:
             return self._drop("tag too far ahead")
         if tag in slot:
+            if slot[tag] != pair:
+                return self._conflict(sender, value)
             return self._drop("duplicate tag")
-        slot[tag] = (value.x, value.v)
+        slot[tag] = pair
         return None
+
+    def _conflict(self, sender: str, value: StageValue) -> str:
+        if self.conflict is None:
+            self.conflict = Conflict(sender, value.step, value.stage)
+        return self._drop("conflicting value")
+
+    def waits_after_gap(self, sender: str) -> bool:
+        """True if the current point waits for `sender` although a later value of it is
+        already in: the awaited one was lost (an honest sender publishes in tag order)."""
+        slot = self._inbox[sender]
+        return self.missing() == sender and any(t > self.tag for t in slot)
 
     def refuse(self, reason: str) -> None:
         """Count a message the runner could not decode; `reason` comes from the runner's
@@ -119,15 +153,23 @@ class AgentNode:
             if self._sent < tag:
                 raise RuntimeError("advance() before the own stage value was handed out")
             xs, vs = [], []
+            old = tag - self.window_size
             for j in self.neighbours:
                 x, v = self._inbox[j].pop(tag)
+                used = self._used[j]
+                used[tag] = (x, v)
+                used.pop(old, None)
                 xs.append(x)
                 vs.append(v)
             self._held = (xs, vs)
         integ = self.integrator
         last = tag == self.final
         y_n = integ.y
-        signals = integ.advance(*self._held, integrate=not last)
+        try:
+            signals = integ.advance(*self._held, integrate=not last)
+        except NonFiniteState as exc:
+            exc.agent = self.id
+            raise
         if tag % STAGES == 0:
             self.log.append((tag // STAGES) * self.settings.dt, y_n, signals)
             if len(self.log) == self.settings.telemetry_batch or last:
@@ -181,6 +223,8 @@ class AgentNode:
             "inbox": {j: [[t, x, v] for t, (x, v) in sorted(slot.items())]
                       for j, slot in self._inbox.items()},
             "held": [list(self._held[0]), list(self._held[1])],
+            "used": {j: [[t, x, v] for t, (x, v) in sorted(u.items())]
+                     for j, u in self._used.items()},
             "window": [list(w) for w in self._window if w is not None],
             "log": {k: list(c) for k, c in log.columns.items()},
             "log_theta_hat": list(log.theta_hat),
@@ -197,6 +241,7 @@ class AgentNode:
         self._inbox = {j: {t: (x, v) for t, x, v in snap["inbox"][j]} for j in
                        self.neighbours}
         self._held = (list(snap["held"][0]), list(snap["held"][1]))
+        self._used = {j: {t: (x, v) for t, x, v in snap["used"][j]} for j in self.neighbours}
         self._window = [None] * self.window_size
         for step, stage, x, v in snap["window"]:
             self._window[tag_of(step, stage) % self.window_size] = StageValue(step, stage, x, v)

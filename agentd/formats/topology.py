@@ -7,12 +7,15 @@ problem is reported as "<file>: <where>: <field>: <reason>", all of them at once
 from __future__ import annotations
 
 import math
+import os
 import re
+import stat
 import tomllib
-from dataclasses import replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+from agentd.core.closed_loop import build_integrator
 from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
 from agentd.core.expr import ExpressionError, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
@@ -21,6 +24,24 @@ from agentd.core.spec import COUPLINGS, AgentSpec, RunSettings, Topology
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 GAIN_FIELDS = {file_name: attr for attr, file_name in GAIN_FILE_NAMES.items()}
+MIN_DT = 1e-9                 # below this a step is lost in the rounding of t
+MAX_T_END = 1e9               # [s]
+MAX_WEIGHT = 1e6              # edge weights; beyond, omega is numerically meaningless
+MAX_NAME = 200
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds that keep a bad or huge input from running for ever or exhausting memory;
+    `--max-steps` and `--max-agents` raise the first two (README, "Failure behaviour")."""
+
+    max_steps: int = 10_000_000
+    max_agents: int = 1_000
+    max_regressor_terms: int = 64
+    max_file_bytes: int = 1 << 20
+
+
+DEFAULT_LIMITS = Limits()
 
 
 class TopologyError(ValueError):
@@ -36,6 +57,7 @@ class _Checker:
 
     def __init__(self, path: str) -> None:
         self.path, self.problems = path, []
+        self.limits = DEFAULT_LIMITS
 
     def fail(self, where: str, field: str, reason: str) -> None:
         self.problems.append(f"{self.path}: {where}: {field}: {reason}")
@@ -51,7 +73,11 @@ class _Checker:
         if isinstance(value, bool) or not isinstance(value, int | float):
             self.fail(where, field, f"must be a number, got {type(value).__name__} {value!r}")
             return None
-        value = float(value)
+        try:
+            value = float(value)
+        except OverflowError:
+            self.fail(where, field, "number too large")
+            return None
         if not math.isfinite(value):
             self.fail(where, field, f"must be finite, got {value!r}")
         elif positive and value <= 0:
@@ -97,20 +123,44 @@ class _Checker:
             self.fail(where, prefix + key, f"unknown field (allowed: {', '.join(sorted(allowed))})")
 
 
-def load(path: str | Path) -> Topology:
+def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
+    """Read and validate a topology file; TopologyError lists every problem. Only a
+    regular file of at most limits.max_file_bytes of UTF-8 TOML is read (a FIFO, a device
+    or a directory is refused without being opened)."""
     path = str(path)
     try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+        info = os.stat(path)
     except FileNotFoundError:
         raise TopologyError([f"{path}: file not found"]) from None
+    except (OSError, ValueError) as exc:
+        raise TopologyError([f"{path}: cannot read: {getattr(exc, 'strerror', exc)}"]) from None
+    if not stat.S_ISREG(info.st_mode):
+        raise TopologyError([f"{path}: not a regular file"])
+    if info.st_size > limits.max_file_bytes:
+        raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
+    try:
+        with open(path, "rb") as fh:
+            raw = fh.read(limits.max_file_bytes + 1)
+    except OSError as exc:
+        raise TopologyError([f"{path}: cannot read: {exc.strerror}"]) from None
+    if len(raw) > limits.max_file_bytes:
+        raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise TopologyError([f"{path}: not UTF-8 text (byte {exc.start})"]) from None
+    try:
+        data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise TopologyError([f"{path}: not valid TOML: {exc}"]) from None
-    return parse(data, path)
+    except (RecursionError, MemoryError):
+        raise TopologyError([f"{path}: not valid TOML: nested too deeply"]) from None
+    return parse(data, path, limits)
 
 
-def parse(data: dict, path: str = "<topology>") -> Topology:
+def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS) -> Topology:
     c = _Checker(path)
+    c.limits = limits
     c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges"}, "file")
     run = c.table(data, "run", "file")
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch"},
@@ -126,6 +176,14 @@ def parse(data: dict, path: str = "<topology>") -> Topology:
     if not isinstance(raw_agents, list) or not raw_agents:
         c.fail("file", "agents", "need a non-empty array of tables [[agents]]")
         raw_agents = []
+    if len(raw_agents) > limits.max_agents:
+        c.fail("file", "agents", f"{len(raw_agents)} agents, more than the limit of "
+                                 f"{limits.max_agents} (raise it with --max-agents)")
+        raise TopologyError(c.problems)
+    raw_edges = data.get("edges")
+    if isinstance(raw_edges, list) and len(raw_edges) > 64 * limits.max_agents:
+        c.fail("file", "edges", f"{len(raw_edges)} edges, more than 64 per agent allowed")
+        raise TopologyError(c.problems)
     agents: list[AgentSpec] = []
     seen: set[str] = set()
     for k, raw in enumerate(raw_agents):
@@ -144,7 +202,37 @@ def parse(data: dict, path: str = "<topology>") -> Topology:
         c.fail("edges", "graph", f"not strongly connected (Assumption 2): no path {pairs}")
         raise TopologyError(c.problems)
     name = data.get("name", Path(path).stem)
-    return Topology(path, str(name), settings, tuple(agents), graph)
+    if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= MAX_NAME:
+        c.fail("file", "name", f"must be 1-{MAX_NAME} printable characters")
+        raise TopologyError(c.problems)
+    topo = Topology(path, name, settings, tuple(agents), graph)
+    _check_initial_values(c, topo)
+    if c.problems:
+        raise TopologyError(c.problems)
+    return topo
+
+
+def _check_initial_values(c: _Checker, topo: Topology) -> None:
+    """Evaluate every regressor and law at the initial state: a non-finite value there
+    (`1e999`, `x/0`, `log(-1)`, `9**9**9**9`) is refused before anything runs."""
+    x0 = {a.id: a.x0 for a in topo.agents}
+    v0 = {a.id: a.v0 for a in topo.agents}
+    for k, a in enumerate(topo.agents):
+        where = f"agents[{k}] (id {a.id!r})"
+        measured = [a.x0, a.v0][:topo.settings.order]
+        for p, value in enumerate(a.plant.phi(measured)):
+            if not math.isfinite(value):
+                c.fail(where, f"plant.phi[{p}]", f"is {value!r} at the initial state "
+                                                 f"({a.phi_text[p]!r})")
+                break
+        else:
+            nbrs = topo.graph.in_neighbours(a.id)
+            integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt)
+            d, signals = integ.dynamics.derivative(integ.y, [x0[j] for j, _ in nbrs],
+                                                   [v0[j] for j, _ in nbrs])
+            if not all(math.isfinite(v) for v in [*d, *signals]):
+                c.fail(where, "controller", "the control law is not finite at the initial "
+                                            "state (gains or initial values too large)")
 
 
 def _settings(c: _Checker, run: dict) -> RunSettings | None:
@@ -168,6 +256,21 @@ def _settings(c: _Checker, run: dict) -> RunSettings | None:
 
 
 def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
+    flag = "--" if where == "command line" else "run."
+    bad = False
+    if s.dt < MIN_DT:
+        c.fail(where, f"{flag}dt", f"must be >= {MIN_DT:g} s, got {s.dt!r}")
+        bad = True
+    if s.t_end > MAX_T_END:
+        c.fail(where, f"{flag}t_end", f"must be <= {MAX_T_END:g} s, got {s.t_end!r}")
+        bad = True
+    if bad:
+        return None
+    steps = s.t_end / s.dt
+    if steps > c.limits.max_steps + 0.5:
+        c.fail(where, f"{flag}t_end", f"t_end/dt = {steps:.4g} steps, more than the limit of "
+                                      f"{c.limits.max_steps} (raise it with --max-steps)")
+        return None
     n = s.n_steps
     if n < 1 or abs(n * s.dt - s.t_end) > 1e-9 * max(1.0, s.t_end):
         c.fail(where, "run.t_end", f"must be a whole number of steps dt={s.dt!r}, "
@@ -176,12 +279,14 @@ def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
     return s
 
 
-def with_overrides(topo: Topology, **changes: Any) -> Topology:
+def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: Any
+                   ) -> Topology:
     """Apply command-line overrides (dt, t_end, tolerance, ...) with the same validation."""
     changes = {k: v for k, v in changes.items() if v is not None}
     if not changes:
         return topo
     c = _Checker(topo.path)
+    c.limits = limits
     for key in ("dt", "t_end", "tolerance"):
         if key in changes:
             c.number(changes, key, "command line", positive=True, prefix="--")
@@ -268,6 +373,10 @@ def _regressor(c: _Checker, plant: dict, where: str, order: int):
     if not texts or not all(isinstance(t, str) for t in texts):
         c.fail(where, "plant.phi", "must be an expression string or a non-empty list of them")
         return None, None
+    if len(texts) > c.limits.max_regressor_terms:
+        c.fail(where, "plant.phi", f"{len(texts)} terms, more than the limit of "
+                                   f"{c.limits.max_regressor_terms}")
+        return None, None
     variables = ("x",) if order == 1 else ("x", "v")
     for k, text in enumerate(texts):
         try:
@@ -297,11 +406,14 @@ def _edges(c: _Checker, raw: Any, ids: set[str]) -> list[Edge]:
                 value = str(value)
             if value is None:
                 c.fail(where, key, "missing")
-            elif value not in ids:
+            elif not isinstance(value, str) or value not in ids:
                 c.fail(where, key, f"unknown agent id {value!r}")
             else:
                 ends.append(value)
         weight = c.number(e, "weight", where, positive=True, default=1.0)
+        if weight is not None and weight > MAX_WEIGHT:
+            c.fail(where, "weight", f"must be <= {MAX_WEIGHT:g}, got {weight!r}")
+            weight = None
         if len(ends) != 2 or weight is None:
             continue
         source, listener = ends
@@ -322,7 +434,9 @@ def to_toml(data: dict) -> str:
         if isinstance(v, bool):
             return "true" if v else "false"
         if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+            body = v.replace("\\", "\\\\").replace('"', '\\"')
+            return '"' + "".join(ch if ch.isprintable() else f"\\u{ord(ch):04x}"
+                                 for ch in body) + '"'
         if isinstance(v, float):
             if v != v:
                 return "nan"

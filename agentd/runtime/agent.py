@@ -39,8 +39,9 @@ from agentd.runtime.zenoh_config import NetworkOptions, open_session
 EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
 WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
-RECOVERY_AFTER_S = 0.2        # waiting this long for one value: ask the sender's window
+RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window
 FETCH_TIMEOUT_S = 1.0
+WATCH_TICK_S = 0.02          # control-plane tick: queries, nudges, progress, stalls
 
 
 class NeighbourLost(RuntimeError):
@@ -48,6 +49,10 @@ class NeighbourLost(RuntimeError):
 
 
 class StartTimeout(RuntimeError):
+    pass
+
+
+class ConflictingValues(NeighbourLost):
     pass
 
 
@@ -175,12 +180,13 @@ class Agent:
         """The lockstep loop (worker thread): drive the node until its last point."""
         node, me, rings = self.node, self.id, self._rings
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
+        outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard
         while not node.finished:
-            value = node.outgoing()
+            value = outgoing()
             if value is not None:
-                put(encode(me, value.step, value.stage, value.x, value.v))
-            j = node.missing()
+                put(encode(me, *value))
+            j = missing()
             while j is not None:
                 payload = rings[j].recv().payload.to_bytes()
                 if self._failure is not None:
@@ -191,11 +197,17 @@ class Agent:
                         self._fetch(j, node.tag)
                 elif not discard(payload):
                     try:
-                        node.deliver(j, decode(payload, j))
+                        value = decode(payload, j)
                     except wire.WireError as exc:
                         node.refuse(exc.reason)
-                j = node.missing()
-            node.advance()
+                    else:
+                        node.deliver(j, value)
+                        if node.conflict is not None:
+                            raise ConflictingValues(self._conflict_text())
+                        if node.waits_after_gap(j):
+                            self._fetch(j, node.tag)
+                j = missing()
+            advance()
             if node.batches_ready:
                 self._publish_batches()
 
@@ -214,6 +226,13 @@ class Agent:
                 continue
             if self.node.deliver(j, value) is None:
                 self.recovered += 1
+            if self.node.conflict is not None:
+                raise ConflictingValues(self._conflict_text())
+
+    def _conflict_text(self) -> str:
+        c = self.node.conflict
+        return (f"two different stage values from {c.sender!r} for step {c.step} stage "
+                f"{c.stage}: a second publisher on its key (or a non-deterministic agent)")
 
     async def _watch(self) -> None:
         """Progress, recovery nudges and the stall watchdog, while the lockstep runs."""
@@ -222,7 +241,7 @@ class Agent:
         last_tag, since, nudged = -1, loop.time(), loop.time()
         next_progress = loop.time()
         while True:
-            await asyncio.sleep(0.01)
+            await asyncio.sleep(WATCH_TICK_S)
             self._serve()
             now = loop.time()
             if now >= next_progress:

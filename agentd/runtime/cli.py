@@ -7,17 +7,69 @@ Zenoh config prints one message per problem and exits with code 2.
 from __future__ import annotations
 
 import argparse
+import errno
 import json
+import math
 import os
+import socket
+import stat
 import sys
 from pathlib import Path
 
 from agentd.core.spec import Topology
-from agentd.formats.topology import ID_PATTERN, TopologyError, load, with_overrides
+from agentd.formats.topology import (
+    DEFAULT_LIMITS,
+    ID_PATTERN,
+    Limits,
+    TopologyError,
+    load,
+    with_overrides,
+)
 from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
 
 EXIT_BAD_INPUT = 2
+EXIT_RUN_FAILED = 4
 OVERRIDES = ("dt", "t_end", "tolerance", "coupling")
+LIMIT_FLAGS = ("max_steps", "max_agents")
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction")
+MAX_TIMEOUT_S = 86400.0
+SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
+
+
+def seconds(text: str) -> float:
+    """argparse type of a timeout: a finite number of seconds in (0, MAX_TIMEOUT_S]."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not (math.isfinite(value) and 0 < value <= MAX_TIMEOUT_S):
+        raise argparse.ArgumentTypeError(f"must be > 0 and <= {MAX_TIMEOUT_S:g} s, got {text}")
+    return value
+
+
+def fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+    if not 0.0 <= value < 1.0:
+        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
+    return value
+
+
+def count(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"not an integer: {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {text}")
+    return value
+
+
+def printable(text: str) -> str:
+    """Terminal escapes and other control characters shown escaped, never emitted."""
+    return "".join(ch if ch.isprintable() or ch == "\n" else repr(ch)[1:-1] for ch in text)
 
 
 class InputError(Exception):
@@ -36,6 +88,11 @@ def _parser() -> argparse.ArgumentParser:
         g.add_argument("--tolerance", help="consensus tolerance on max|x_i - omega^T xbar|")
         g.add_argument("--coupling", help="exact (default: exchange at every RK4 stage) or hold "
                        "(exchange once per step, zero-order hold)")
+        g.add_argument("--max-steps", type=count, default=None,
+                       help=f"refuse runs longer than this (default {DEFAULT_LIMITS.max_steps})")
+        g.add_argument("--max-agents", type=count, default=None,
+                       help=f"refuse topologies larger than this (default "
+                            f"{DEFAULT_LIMITS.max_agents})")
         if net:
             z = sp.add_argument_group("Zenoh (default: 127.0.0.1 only, multicast off)")
             z.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
@@ -51,15 +108,27 @@ def _parser() -> argparse.ArgumentParser:
 
     def child(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--run-id", required=True)
-        sp.add_argument("--start-timeout", type=float, default=30.0)
+        sp.add_argument("--start-timeout", type=seconds, default=30.0)
+
+    def testing(sp: argparse.ArgumentParser) -> None:
+        # Testing only: agents discard this share of received stage values (recovered from
+        # the senders' windows), as a lossy link would.
+        sp.add_argument("--test-drop-fraction", type=fraction, default=None,
+                        help=argparse.SUPPRESS)
+
+    def force(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--force", action="store_true",
+                        help="replace existing output files (--record, --json)")
 
     sp = sub.add_parser("launch", help="run every agent as its own process (+ observer)")
     common(sp)
     sp.add_argument("--record", metavar="RRD", help="record the run to this .rrd file")
     sp.add_argument("--json", metavar="FILE", help="write the summary and results as JSON")
     sp.add_argument("--run-id", help="run id in key expressions (default: generated)")
-    sp.add_argument("--start-timeout", type=float, default=30.0,
+    sp.add_argument("--start-timeout", type=seconds, default=30.0,
                     help="seconds to wait for every process to be present (default 30)")
+    force(sp)
+    testing(sp)
     sp.add_argument("--quiet", action="store_true", help="no progress lines")
     sp.add_argument("--agents", metavar="IDS",
                     help="start only these agents here, comma-separated ('none' for none): "
@@ -74,6 +143,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--solver", choices=["reference", "vectorised"], default="reference",
                     help="reference: per-agent stage machines, bit-identical to a distributed "
                          "run (default); vectorised: numpy over all agents, for large N")
+    force(sp)
 
     sp = sub.add_parser("check", help="validate a topology and print its graph facts")
     common(sp, net=False)
@@ -83,16 +153,24 @@ def _parser() -> argparse.ArgumentParser:
     child(sp)
     sp.add_argument("--id", required=True)
     sp.add_argument("--record", action="store_true", help="an observer takes part")
+    testing(sp)
 
     sp = sub.add_parser("observer", help="(internal) the recording process")
     common(sp)
     child(sp)
     sp.add_argument("--out", required=True, metavar="RRD")
+    testing(sp)
     return p
 
 
+def _limits(args: argparse.Namespace) -> Limits:
+    return Limits(max_steps=args.max_steps or DEFAULT_LIMITS.max_steps,
+                  max_agents=args.max_agents or DEFAULT_LIMITS.max_agents)
+
+
 def _topology(args: argparse.Namespace) -> Topology:
-    topo = load(args.topology)
+    limits = _limits(args)
+    topo = load(args.topology, limits)
     changes: dict[str, object] = {}
     for key in OVERRIDES:
         raw = getattr(args, key)
@@ -106,15 +184,15 @@ def _topology(args: argparse.Namespace) -> Topology:
         except ValueError:
             raise TopologyError([f"{args.topology}: command line: --{key.replace('_', '-')}: "
                                  f"not a number: {raw!r}"]) from None
-    return with_overrides(topo, **changes)
+    return with_overrides(topo, limits, **changes)
 
 
 def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
     out: list[str] = []
-    for key in OVERRIDES:
-        raw = getattr(args, key)
+    for key in PASSED_TO_CHILDREN:
+        raw = getattr(args, key, None)
         if raw is not None:
-            out += [f"--{key.replace('_', '-')}", raw]
+            out += [f"--{key.replace('_', '-')}", str(raw)]
     return tuple(out)
 
 
@@ -127,17 +205,57 @@ def _network(args: argparse.Namespace) -> NetworkOptions:
         build(net)
     except ZenohConfigError as exc:
         raise InputError(f"--zenoh-config/--connect/--listen: {exc}") from None
+    for endpoint in net.listen:
+        _check_listen(endpoint)
     return net
 
 
-def _output_path(path: str | None, flag: str) -> None:
+def _check_listen(endpoint: str) -> None:
+    """A tcp/udp --listen endpoint must be bindable here: not in use, an address of this
+    host (checked by binding it for a moment, on the address given only)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic"):
+        return
+    host, _, port = rest.split("#", 1)[0].rpartition(":")
+    host = host.strip("[]")
+    if not port.isdigit() or int(port) == 0:
+        return
+    family = socket.AF_INET6 if ":" in host else socket.AF_INET
+    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
+    with socket.socket(family, kind) as sock:
+        try:
+            sock.bind((host, int(port)))
+        except OSError as exc:
+            why = {errno.EADDRINUSE: "port in use",
+                   errno.EADDRNOTAVAIL: "not an address of this host"}.get(exc.errno,
+                                                                           exc.strerror)
+            raise InputError(f"--listen: {endpoint}: {why}") from None
+
+
+def _output_path(path: str | None, flag: str, args: argparse.Namespace,
+                 *, replace: bool | None = None) -> None:
+    """An output file must be new (or --force), a regular file, writable, and not one of
+    the inputs; checked before anything starts."""
     if path is None:
         return
-    parent = Path(path).resolve().parent
+    target = Path(path).resolve()
+    inputs = [p for p in (args.topology, getattr(args, "zenoh_config", None)) if p]
+    if any(target == Path(p).resolve() for p in inputs):
+        raise InputError(f"{path}: {flag}: is an input of this run")
+    parent = target.parent
     if not parent.is_dir():
         raise InputError(f"{path}: {flag}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK):
+    if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"{path}: {flag}: directory {parent} is not writable")
+    if not os.path.lexists(target):
+        return
+    info = os.stat(target) if target.exists() else None
+    if info is None or not stat.S_ISREG(info.st_mode):
+        raise InputError(f"{path}: {flag}: exists and is not a regular file")
+    if not (getattr(args, "force", False) if replace is None else replace):
+        raise InputError(f"{path}: {flag}: exists (use --force to replace it)")
+    if not os.access(target, os.W_OK):
+        raise InputError(f"{path}: {flag}: not writable")
 
 
 def _run_id(value: str | None) -> str | None:
@@ -152,6 +270,9 @@ def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] |
     if args.agents.strip() in ("", "none"):
         return ()
     ids = tuple(a.strip() for a in args.agents.split(","))
+    twice = sorted({a for a in ids if ids.count(a) > 1})
+    if twice:
+        raise InputError(f"--agents: {', '.join(map(repr, twice))} given more than once")
     unknown = [a for a in ids if a not in topo.graph.ids]
     if unknown:
         raise InputError(f"{args.topology}: --agents: no agent {', '.join(map(repr, unknown))} "
@@ -163,8 +284,10 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
     net = _network(args)
-    _output_path(args.record, "--record")
-    _output_path(args.json, "--json")
+    _output_path(args.record, "--record", args)
+    _output_path(args.json, "--json", args)
+    if args.record and args.json and Path(args.record).resolve() == Path(args.json).resolve():
+        raise InputError("--json: the same file as --record")
     agents = _agent_subset(args, topo)
     if (agents is not None or args.expect_observer) and not args.run_id:
         raise InputError("--agents/--expect-observer: a run split across hosts needs the "
@@ -181,17 +304,23 @@ def cmd_launch(args: argparse.Namespace) -> int:
 
 def cmd_simulate(args: argparse.Namespace) -> int:
     from agentd.core import reference
+    from agentd.core.closed_loop import NonFiniteState
     from agentd.core.summary import format_table, summarize
     topo = _topology(args)
-    _output_path(args.record, "--record")
-    _output_path(args.json, "--json")
+    _output_path(args.record, "--record", args)
+    _output_path(args.json, "--json", args)
     if args.solver == "vectorised" and args.record:
         raise InputError("--record: only the reference solver records every sample")
-    if args.solver == "vectorised":
-        from agentd.core import vectorised
-        traj = vectorised.simulate(topo)
-    else:
-        traj = reference.simulate(topo)
+    try:
+        if args.solver == "vectorised":
+            from agentd.core import vectorised
+            traj = vectorised.simulate(topo)
+        else:
+            traj = reference.simulate(topo)
+    except NonFiniteState as exc:
+        print(f"agent {exc.agent}: {exc}", file=sys.stderr)
+        _write_json(args.json, {"status": "failed", "reasons": [f"agent {exc.agent}: {exc}"]})
+        return EXIT_RUN_FAILED
     finals = {i: (y[0], y[1] if topo.settings.order == 2 else 0.0)
               for i, y in traj.final_state.items()}
     summary = summarize(topo, finals)
@@ -200,10 +329,15 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from agentd.formats.recording import record_trajectory
         scalars = record_trajectory(args.record, traj)
         print(f"recorded {scalars} scalars to {args.record}")
-    if args.json:
-        with open(args.json, "w") as fh:
-            json.dump({"summary": summary, "final_state": traj.final_state}, fh, indent=1)
+    _write_json(args.json, {"status": "reached" if summary["reached"] else "not-reached",
+                            "summary": summary, "final_state": traj.final_state})
     return 0 if summary["reached"] else 1
+
+
+def _write_json(path: str | None, data: dict) -> None:
+    if path:
+        with open(path, "w") as fh:
+            json.dump(data, fh, indent=1)
 
 
 def cmd_check(args: argparse.Namespace) -> int:
@@ -212,11 +346,20 @@ def cmd_check(args: argparse.Namespace) -> int:
     s = topo.settings
     print(f"{topo.path}: OK: {topo.name}, {len(topo.agents)} agents, {len(topo.graph.edges)} "
           f"edges, order {s.order}, dt {s.dt:g} s, t_end {s.t_end:g} s ({s.n_steps} steps)")
-    print("Laplacian L = D - A (rows/columns in agent order "
-          f"{', '.join(topo.graph.ids)}):")
-    for row in laplacian(topo.graph):
-        print("  [" + " ".join(f"{v:6.3f}" for v in row) + "]")
-    print("omega  =", [round(float(w), 12) for w in omega(topo.graph)])
+    weights = omega(topo.graph)
+    if len(topo.agents) <= SMALL_GRAPH:
+        print("Laplacian L = D - A (rows/columns in agent order "
+              f"{', '.join(topo.graph.ids)}):")
+        for row in laplacian(topo.graph):
+            print("  [" + " ".join(f"{v:6.3f}" for v in row) + "]")
+        print("omega  =", [float(w) for w in weights])
+    else:
+        degrees = [sum(w for _, w in topo.graph.in_neighbours(i)) for i in topo.graph.ids]
+        print(f"Laplacian L = D - A: {len(topo.agents)} x {len(topo.agents)}, in-degrees "
+              f"d_i in [{min(degrees):g}, {max(degrees):g}] (printed only up to "
+              f"{SMALL_GRAPH} agents)")
+        print(f"omega: {len(weights)} entries in [{float(min(weights))!r}, "
+              f"{float(max(weights))!r}]")
     print(f"omega^T xbar (predicted consensus point) = {topo.predicted_consensus():.15f}")
     return 0
 
@@ -227,14 +370,15 @@ def cmd_agent(args: argparse.Namespace) -> int:
     if args.id not in topo.graph.ids:
         raise InputError(f"{args.topology}: --id: no agent {args.id!r} in the file")
     opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
-                              start_timeout=args.start_timeout)
+                              start_timeout=args.start_timeout,
+                              drop_fraction=args.test_drop_fraction or 0.0)
     return agent.main(topo, args.id, opts, _network(args))
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
     from agentd.runtime import observer
     topo = _topology(args)
-    _output_path(args.out, "--out")
+    _output_path(args.out, "--out", args, replace=True)   # the launcher checked it
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
                                     start_timeout=args.start_timeout)
     return observer.main(topo, opts, _network(args))
@@ -250,8 +394,13 @@ def main(argv: list[str] | None = None) -> int:
         return COMMANDS[args.command](args)
     except TopologyError as exc:
         for problem in exc.problems:
-            print(f"error: {problem}", file=sys.stderr)
+            print(f"error: {printable(problem)}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except InputError as exc:
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {printable(str(exc))}", file=sys.stderr)
         return EXIT_BAD_INPUT
+    except BrokenPipeError:
+        # The reader went away (`agentd simulate ... | head`): stop quietly.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        return 0

@@ -26,6 +26,7 @@ from dataclasses import dataclass, field, replace
 
 from agentd.core.spec import Topology
 from agentd.core.summary import format_table, summarize
+from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -34,6 +35,8 @@ EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 1
 STOP_GRACE_S = 5.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
+RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
+EXIT_BAD_INPUT = 2
 
 
 def new_run_id() -> str:
@@ -184,9 +187,23 @@ class Launcher:
         else:
             hub_net = NetworkOptions(listen=(local,))
             self.child_net = NetworkOptions(connect=(local,))
-        hub = open_session(hub_net)
+        try:
+            hub = open_session(hub_net)
+        except Exception as exc:        # zenoh.ZError: e.g. an endpoint that cannot be bound
+            self._say(f"launcher: cannot open the Zenoh hub: {exc}")
+            self._write_json({"status": "failed", "reasons": [f"Zenoh hub: {exc}"],
+                              "run_id": self.opts.run_id})
+            return EXIT_BAD_INPUT
         progress = asyncio.create_task(self._progress())
         try:
+            if self.net.is_lan:
+                clash = await self._already_running(hub)
+                if clash:
+                    self._say(f"launcher: run id {self.opts.run_id} is already in use on this "
+                              f"Zenoh network by {', '.join(clash)}; choose another --run-id")
+                    self._write_json({"status": "failed", "run_id": self.opts.run_id,
+                                      "reasons": [f"run id in use by {', '.join(clash)}"]})
+                    return EXIT_BAD_INPUT
             if self.opts.record:
                 await self._spawn("observer", self._command("observer", "--out",
                                                              self.opts.record))
@@ -211,6 +228,20 @@ class Launcher:
         if sys.stderr.isatty() and not self.opts.quiet:
             print(file=sys.stderr)
         return self._report(time.perf_counter() - self.t0)
+
+    async def _already_running(self, hub) -> list[str]:
+        """Agents we would start (or the observer) already alive under this run id."""
+        run = self.opts.run_id
+        mine = {wire.alive_key(run, a): f"agent {a}" for a in self._local_agents()}
+        if self.opts.record:
+            mine[wire.observer_alive_key(run)] = "observer"
+        await asyncio.sleep(RUN_ID_PROBE_S)          # let the hub's links come up
+
+        def probe() -> list[str]:
+            replies = hub.liveliness().get(f"agentd/{run}/alive/**", timeout=RUN_ID_PROBE_S)
+            keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
+            return sorted(mine[k] for k in keys & mine.keys())
+        return await asyncio.to_thread(probe)
 
     def _where_we_looked(self) -> str:
         n = self.net
@@ -246,13 +277,23 @@ class Launcher:
     def _report(self, wall: float) -> int:
         results = self._results()
         local = self._local_agents()
+        base = {"run_id": self.opts.run_id, "wall_s": wall,
+                "agents": {i: results[i] for i in local if i in results},
+                "observer": results.get("observer")}
         if self.interrupted:
+            self._write_json({"status": "interrupted", "reasons": ["interrupted by signal"],
+                              **base})
             return EXIT_INTERRUPTED
         if self.failed or any(i not in results for i in local):
             names = ", ".join(f"{n} (exit {c})" for n, c in self.failed) or "unknown"
-            self._say(f"launcher: run failed: {names}")
-            if any(c == 3 for _, c in self.failed):
+            reasons = [f"agent {e['id']}: state became non-finite at step {e['step']} "
+                       f"(t = {e['t']:.6g} s)" for c in self.children for e in c.events
+                       if e.get("event") == "non_finite"]
+            reasons += [f"{n} exited with code {c}" for n, c in self.failed]
+            self._say(f"launcher: run failed: {reasons[0] if reasons else names}")
+            if any(c == EXIT_START_TIMEOUT for _, c in self.failed):
                 self._say(self._where_we_looked())
+            self._write_json({"status": "failed", "reasons": reasons, **base})
             return EXIT_CHILD_FAILED
         observer = results.get("observer")
         order2 = self.topo.settings.order == 2
@@ -282,17 +323,21 @@ class Launcher:
               f"{self.opts.run_id}")
         if observer:
             print(f"recorded {observer['scalars']} scalars to {observer['path']}")
-        if self.opts.json_path:
+        reached = summary is None or summary["reached"]
+        status = "reached" if summary and reached else "not-reached" if summary else "completed"
+        self._write_json({"status": status, "reasons": [], **base, "summary": summary,
+                          "launcher_cpu_s": time.process_time(),
+                          "startup_s": self._startup_s(), "finals": finals})
+        return EXIT_REACHED if reached else EXIT_NOT_REACHED
+
+    def _write_json(self, data: dict) -> None:
+        if not self.opts.json_path:
+            return
+        try:
             with open(self.opts.json_path, "w") as fh:
-                json.dump({"summary": summary, "wall_s": wall, "run_id": self.opts.run_id,
-                           "launcher_cpu_s": time.process_time(),
-                           "startup_s": self._startup_s(),
-                           "finals": finals,
-                           "agents": {i: results[i] for i in local}, "observer": observer},
-                          fh, indent=1)
-        if summary is None:
-            return EXIT_REACHED
-        return EXIT_REACHED if summary["reached"] else EXIT_NOT_REACHED
+                json.dump(data, fh, indent=1)
+        except OSError as exc:
+            self._say(f"launcher: could not write {self.opts.json_path}: {exc.strerror}")
 
 
 async def lines(stream: asyncio.StreamReader):

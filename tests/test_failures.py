@@ -1,0 +1,213 @@
+"""Faults at run time, with real processes and Zenoh sessions on loopback: lost messages, a
+flood at an agent's key, a paused observer, a killed launcher, a state that blows up."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from pathlib import Path
+
+import msgpack
+import numpy as np
+import pytest
+
+from agentd.core.reference import simulate
+from agentd.formats import rrd, wire
+from agentd.formats.recording import signal_paths
+from agentd.formats.topology import load, to_toml, with_overrides
+from agentd.runtime.launcher import free_loopback_endpoint
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
+
+from conftest import FIRST, SECOND, agentd, shipped
+
+pytestmark = pytest.mark.process
+
+
+def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 300):
+    out = tmp_path / "result.json"
+    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
+    data = json.loads(out.read_text()) if out.exists() else None
+    return result, data
+
+
+def assert_equals_reference(data: dict, topo, rec: Path | None = None) -> None:
+    reference = simulate(topo)
+    for a in topo.agents:
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id], a.id
+    if rec is not None:
+        recording = rrd.read(str(rec))
+        steps = np.arange(topo.settings.n_steps + 1)
+        for a in topo.agents:
+            for entity in signal_paths(topo, a.id):
+                assert np.array_equal(recording.steps(entity), steps), entity
+            assert np.array_equal(recording.values(f"x/{a.id}"),
+                                  np.array(reference.samples[a.id].columns["x"]))
+
+
+@pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])
+def test_lost_stage_values_are_recovered_and_the_run_is_bit_identical(path, tmp_path):
+    topo = with_overrides(load(path), t_end=2.0)
+    rec = tmp_path / "lossy.rrd"
+    result, data = launch(path, tmp_path, "--t-end", "2", "--test-drop-fraction", "0.03",
+                          "--record", rec)
+    assert result.returncode == 1, result.stderr            # 2 s: not at consensus yet
+    assert "Traceback" not in result.stderr
+    discarded = sum(a["discarded"] for a in data["agents"].values())
+    recovered = sum(a["recovered"] for a in data["agents"].values())
+    assert discarded > 30 and recovered >= discarded, data["agents"]
+    assert_equals_reference(data, topo, rec)
+
+
+def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
+    """Tens of thousands of well-formed (and malformed) stage messages on agent 1's key,
+    which agent 4 listens to, from a separate Zenoh session, while the run goes on."""
+    t_end = "3"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    run_id = f"flood-{os.getpid()}"
+    endpoint = free_loopback_endpoint()
+    stop = threading.Event()
+    sent = {"n": 0}
+
+    def flood() -> None:
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        pub = session.declare_publisher(wire.stage_key(run_id, "1"))
+        garbage = msgpack.packb({"ver": 7, "id": "1"})
+        deadline = time.monotonic() + 60
+        try:
+            while not stop.is_set() and time.monotonic() < deadline:     # agent 4 is up
+                if any(r.ok for r in session.liveliness().get(wire.alive_key(run_id, "4"),
+                                                              timeout=0.5)):
+                    break
+                time.sleep(0.05)
+            while not stop.is_set() and sent["n"] < 60_000 and time.monotonic() < deadline:
+                k = sent["n"]
+                pub.put(wire.encode_stage("1", k % 50, k % 4, 99.0, 0.0) if k % 3 else garbage)
+                sent["n"] += 1
+        finally:
+            pub.undeclare()
+            session.close()
+
+    flooder = threading.Thread(target=flood)
+    flooder.start()
+    try:
+        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
+                              "--listen", endpoint)
+    finally:
+        stop.set()
+        flooder.join(timeout=60)
+    assert sent["n"] >= 10_000, sent
+    assert "Traceback" not in result.stderr
+    # Well-formed forgeries on a neighbour's key cannot be told apart from the neighbour
+    # without authentication (see Security), but they never pass silently: either the run
+    # is unchanged or agent 4 stops it naming the conflicting values.
+    if result.returncode == 1:
+        assert_equals_reference(data, topo)
+        assert data["agents"]["4"]["dropped"] > 0
+    else:
+        assert result.returncode == 3, result.stderr
+        assert "agent 4: run failed: two different stage values from '1'" in result.stderr
+        assert data["status"] == "failed" and data["reasons"], data
+
+
+def test_a_paused_observer_still_completes_the_recording(tmp_path):
+    t_end = "10"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    rec = tmp_path / "paused.rrd"
+    out = tmp_path / "r.json"
+    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--t-end",
+                             t_end, "--record", str(rec), "--json", str(out), "--quiet"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    observer = None
+    deadline = time.monotonic() + 30
+    while observer is None and time.monotonic() < deadline:
+        observer = next(iter(children_with(proc.pid, "observer")), None)
+        time.sleep(0.05)
+    assert observer, "no observer process"
+    time.sleep(0.5)
+    os.kill(observer, signal.SIGSTOP)
+    time.sleep(5.0)
+    os.kill(observer, signal.SIGCONT)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err                            # completed, not yet reached
+    data = json.loads(out.read_text())
+    assert data["observer"]["missing_batches"] == {}, data["observer"]
+    assert_equals_reference(data, topo, rec)
+
+
+def children_with(parent: int, text: str) -> list[int]:
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and text in cmd:
+            found.append(int(pid))
+    return found
+
+
+def running(pids: list[int]) -> list[int]:
+    """Those of pids that still run (a zombie has exited; its reaper may be slow)."""
+    out = []
+    for pid in pids:
+        try:
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if state != "Z":
+            out.append(pid)
+    return out
+
+
+def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
+    rec = tmp_path / "orphan.rrd"
+    run_id = f"orphan-{os.getpid()}"
+    err_path = tmp_path / "launcher.err"
+    with open(err_path, "w") as err:
+        proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
+                                 "--record", str(rec), "--run-id", run_id],
+                                stdout=subprocess.DEVNULL, stderr=err)
+    deadline = time.monotonic() + 60
+    while len(children_with(proc.pid, run_id)) < 5 and time.monotonic() < deadline:
+        time.sleep(0.1)
+    kids = children_with(proc.pid, run_id)
+    assert len(kids) == 5
+    time.sleep(1.0)
+    proc.kill()
+    proc.wait()
+    t0 = time.monotonic()
+    while running(kids) and time.monotonic() - t0 < 10:
+        time.sleep(0.05)
+    alive = running(kids)
+    assert not alive, f"children left after the launcher died: {alive}"
+    assert time.monotonic() - t0 < 6
+    recording = rrd.read(str(rec))                            # footer written, readable
+    assert len(recording.steps("x/1")) > 0
+    check = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rec)],
+                           capture_output=True, text=True)
+    assert check.returncode == 0, check.stderr
+
+
+def test_a_state_that_becomes_non_finite_stops_the_run_with_its_name(tmp_path):
+    data = shipped(FIRST)
+    data["run"]["t_end"] = 20.0
+    data["agents"][2]["plant"]["phi"] = ["x**1000"]
+    data["agents"][2]["x0"] = 1.01
+    path = tmp_path / "blowup.toml"
+    path.write_text(to_toml(data))
+    t0 = time.monotonic()
+    result, out = launch(path, tmp_path, timeout=120)
+    assert result.returncode == 3, result.stderr
+    assert "agent 3: state became non-finite at step" in result.stderr
+    assert "Traceback" not in result.stderr
+    assert out["status"] == "failed"
+    assert out["reasons"][0].startswith("agent 3: state became non-finite at step")
+    assert time.monotonic() - t0 < 30
