@@ -89,14 +89,26 @@ def test_bad_deliveries_are_dropped_with_a_fixed_reason():
     assert node.deliver("2", StageValue(0, 0, 1.0, 0.0)) == "stale tag"
     assert node.deliver("2", StageValue(10 ** 6, 0, 1.0, 0.0)) == "tag too far ahead"
     assert node.deliver("2", StageValue(0, 2, 1.0, 0.0)) is None
-    assert node.deliver("2", StageValue(0, 2, 9.0, 0.0)) == "duplicate tag"
+    assert node.deliver("2", StageValue(0, 2, 1.0, 0.0)) == "duplicate tag"
     assert node.deliver("3", StageValue(0, 1, 1.0, 0.0)) == "unknown sender"
     node.refuse("not msgpack")
-    assert node.dropped == 5
+    assert node.dropped == 5 and node.conflict is None
     assert set(DROP_REASONS) <= set(node.drop_reasons)
     assert {k: v for k, v in node.drop_reasons.items() if v} == {
         "stale tag": 1, "tag too far ahead": 1, "duplicate tag": 1, "unknown sender": 1,
         "not msgpack": 1}
+
+
+@pytest.mark.parametrize("when", ["pending", "used"])
+def test_two_different_values_for_one_tag_are_a_conflict_never_silent(when):
+    _, node = two_agents()
+    node.outgoing()
+    node.deliver("2", StageValue(0, 0, 1.0, 0.0))
+    node.deliver("4", StageValue(0, 0, 1.0, 0.0))
+    if when == "used":
+        node.advance()                      # the first value was used; the second is stale
+    assert node.deliver("2", StageValue(0, 0, 1.5, 0.0)) == "conflicting value"
+    assert node.conflict == ("2", 0, 0)
 
 
 def test_snapshot_restore_round_trips_bit_for_bit_mid_run():
