@@ -114,6 +114,7 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
         assert data["status"] == "failed" and data["reasons"], data
 
 
+@pytest.mark.slow
 def test_a_paused_observer_still_completes_the_recording(tmp_path):
     t_end = "10"
     topo = with_overrides(load(FIRST), t_end=float(t_end))
@@ -187,7 +188,8 @@ def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
     while running(kids) and time.monotonic() - t0 < 10:
         time.sleep(0.05)
     alive = running(kids)
-    assert not alive, f"children left after the launcher died: {alive}"
+    assert not alive, ("children left after the launcher died: "
+                       + "; ".join(Path(f"/proc/{k}/cmdline").read_text() for k in alive))
     assert time.monotonic() - t0 < 6
     recording = rrd.read(str(rec))                            # footer written, readable
     assert len(recording.steps("x/1")) > 0

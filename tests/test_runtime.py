@@ -49,6 +49,7 @@ def processes_with(text: str) -> list[int]:
     return found
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("path", [FIRST, SECOND], ids=["case1-first-order",
                                                         "case2-second-order"])
 def test_paper_case_reaches_the_predicted_consensus_point(path, tmp_path):
@@ -123,6 +124,7 @@ def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
     proc.send_signal(signal.SIGINT)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 130, err
+    assert "Traceback" not in err and "Exception" not in err, err
     time.sleep(0.2)
     assert processes_with(run_id) == [], "children left behind"
     recording = rrd.read(str(rec))
@@ -204,3 +206,28 @@ def test_missing_neighbour_gives_a_clear_error_not_a_hang(tmp_path):
     assert result.returncode == 3
     assert "agent 1: after 1.5 s still missing: agent 2, agent 4" in result.stderr
     assert time.monotonic() - t0 < 30
+
+
+def test_a_killed_agent_stops_its_neighbours_cleanly(tmp_path):
+    """kill -9 of one agent mid-run (no restart policy): the launcher names it and stops the
+    rest; no process prints a traceback and none is left behind."""
+    run_id = f"kill-{os.getpid()}"
+    out = tmp_path / "r.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(FIRST), "--run-id", run_id,
+         "--json", str(out)], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.monotonic() + 60
+    for line in proc.stderr:
+        if line.startswith("step ") and not line.startswith("step 0/"):
+            break
+        assert time.monotonic() < deadline, "no progress"
+    victim = next(p for p in processes_with(run_id)
+                  if "--id\x002\x00" in Path(f"/proc/{p}/cmdline").read_text())
+    os.kill(victim, signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 3, err
+    assert "launcher: run failed: agent 2 exited with code -9" in err
+    assert "Traceback" not in err and "Exception" not in err, err
+    assert json.loads(out.read_text())["status"] == "failed"
+    time.sleep(0.2)
+    assert processes_with(run_id) == []

@@ -258,8 +258,9 @@ class AgentNode:
 
 def build_node(topo: Topology, agent_id: str) -> AgentNode:
     """The node of one agent of a topology, as every runner builds it. An honest neighbour
-    is never more than N steps ahead (strongly connected lockstep), so the lead bound and the
-    served window are N + 1 steps (at least 64)."""
-    steps = max(64, len(topo.agents) + 1)
+    is never more than N steps ahead (strongly connected lockstep), and an agent restarted
+    from a checkpoint is at most checkpoint_every steps behind, so the lead bound and the
+    served window are max(64, N + 1) + checkpoint_every steps."""
+    steps = max(64, len(topo.agents) + 1) + topo.settings.checkpoint_every
     return AgentNode(topo.agent(agent_id), topo.graph.in_neighbours(agent_id), topo.settings,
                      max_lead_steps=steps, window_steps=steps)

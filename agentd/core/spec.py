@@ -11,6 +11,7 @@ from agentd.core.graph import Graph, consensus_point
 from agentd.core.plant import PlantParams
 
 COUPLINGS = ("exact", "hold")
+RESTART_POLICIES = ("never", "on-failure")
 
 
 @dataclass(frozen=True)
@@ -31,6 +32,9 @@ class RunSettings:
     tolerance: float
     coupling: str = "exact"
     telemetry_batch: int = 100
+    checkpoint_every: int = 500     # steps between an agent's checkpoints (restart, resume)
+    restart: str = "never"          # what the launcher does when a process fails
+    max_restarts: int = 3           # per process, with restart = "on-failure"
 
     @property
     def n_steps(self) -> int:

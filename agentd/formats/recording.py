@@ -65,23 +65,34 @@ def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream
     return rec
 
 
-def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) -> int:
-    """Write one telemetry batch as columns; returns the number of scalars written."""
+def batch_series(topo: Topology, batch: TelemetryBatch) -> list[tuple[str, np.ndarray]]:
+    """(entity path, values) of every per-step entity of one telemetry batch."""
     cols = batch.columns
-    index = [rr.TimeColumn("sim_time", duration=np.frombuffer(cols["t"], dtype=np.float64)),
-             rr.TimeColumn("step", sequence=np.arange(batch.first, batch.first + batch.count))]
-    written = 0
-    for sig in signals_of(topo.settings.order):
-        rec.send_columns(f"{sig.entity}/{batch.agent}", indexes=index,
-                         columns=rr.Scalars.columns(scalars=np.frombuffer(cols[sig.name])))
-        written += batch.count
+    out = [(f"{sig.entity}/{batch.agent}", np.frombuffer(cols[sig.name], dtype=np.float64))
+           for sig in signals_of(topo.settings.order)]
     theta = np.frombuffer(batch.theta_hat, dtype=np.float64).reshape(batch.count, -1)
-    for k, path in enumerate(theta_paths(batch.agent, batch.n_params)):
-        rec.send_columns(path, indexes=index, columns=rr.Scalars.columns(scalars=theta[:, k]))
-        written += batch.count
-    rec.send_columns(f"dropped/{batch.agent}", indexes=index,
-                     columns=rr.Scalars.columns(scalars=np.full(batch.count,
-                                                                float(batch.dropped))))
+    out += [(path, theta[:, k]) for k, path in enumerate(theta_paths(batch.agent,
+                                                                     batch.n_params))]
+    out.append((f"dropped/{batch.agent}", np.full(batch.count, float(batch.dropped))))
+    return out
+
+
+def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch,
+              present: dict[str, set[int]] | None = None) -> int:
+    """Write one telemetry batch as columns, leaving out the (entity, step) rows in
+    `present` (already in an earlier segment); returns the number of scalars written."""
+    times = np.frombuffer(batch.columns["t"], dtype=np.float64)
+    steps = np.arange(batch.first, batch.first + batch.count)
+    written = 0
+    for path, values in batch_series(topo, batch):
+        have = present.get(path) if present else None
+        keep = slice(None) if not have else np.array([s not in have for s in steps])
+        if have and not keep.any():
+            continue
+        rec.send_columns(path, indexes=[rr.TimeColumn("sim_time", duration=times[keep]),
+                                        rr.TimeColumn("step", sequence=steps[keep])],
+                         columns=rr.Scalars.columns(scalars=values[keep]))
+        written += len(steps[keep])
     return written
 
 

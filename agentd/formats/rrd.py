@@ -1,11 +1,15 @@
 """Read an agentd recording back (tests, benchmarks, users' own analysis).
 
 Uses rerun.chunk.RrdReader, which also reads what was flushed by a writer that was killed.
+A recording is one file, or, while its run is unfinished (or its observer was killed), the
+segments `<path>.part<k>` that the observer merges into `<path>` at the end; `read` takes
+whichever is there.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import numpy as np
 from rerun.chunk import RrdReader
@@ -25,10 +29,24 @@ class Recording:
         return self.series[path][1]
 
 
+def segments(path: str) -> list[Path]:
+    """The unmerged segments of a recording, in order."""
+    found = Path(path).parent.glob(Path(path).name + ".part*")
+    return sorted((p for p in found if p.suffix[5:].isdigit()), key=lambda p: int(p.suffix[5:]))
+
+
+def sources(path: str) -> list[Path]:
+    return [Path(path)] if Path(path).exists() else segments(path)
+
+
 def read(path: str) -> Recording:
+    files = sources(path)
+    if not files:
+        raise FileNotFoundError(path)
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     out = Recording()
-    for chunk in RrdReader(path).stream().to_chunks():
+    chunks = (c for f in files for c in RrdReader(str(f)).stream().to_chunks())
+    for chunk in chunks:
         entity = chunk.entity_path.lstrip("/")
         batch = chunk.to_record_batch()
         if chunk.is_static:

@@ -20,7 +20,7 @@ from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
 from agentd.core.expr import ExpressionError, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
 from agentd.core.plant import PlantParams
-from agentd.core.spec import COUPLINGS, AgentSpec, RunSettings, Topology
+from agentd.core.spec import COUPLINGS, RESTART_POLICIES, AgentSpec, RunSettings, Topology
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 GAIN_FIELDS = {file_name: attr for attr, file_name in GAIN_FILE_NAMES.items()}
@@ -163,8 +163,8 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     c.limits = limits
     c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges"}, "file")
     run = c.table(data, "run", "file")
-    c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch"},
-              "[run]", "run.")
+    c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
+                    "checkpoint_every", "restart", "max_restarts"}, "[run]", "run.")
     settings = _settings(c, run)
     order = settings.order if settings else 1
     defaults = c.table(data, "defaults", "file", required=False)
@@ -249,9 +249,18 @@ def _settings(c: _Checker, run: dict) -> RunSettings | None:
     batch = run.get("telemetry_batch", 100)
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         c.fail("[run]", "run.telemetry_batch", f"must be an integer >= 1, got {batch!r}")
+    every = run.get("checkpoint_every", RunSettings.checkpoint_every)
+    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= 100_000:
+        c.fail("[run]", "run.checkpoint_every", f"must be an integer in 1..100000, got {every!r}")
+    restart = run.get("restart", "never")
+    if restart not in RESTART_POLICIES:
+        c.fail("[run]", "run.restart", f"must be one of {RESTART_POLICIES}, got {restart!r}")
+    most = run.get("max_restarts", RunSettings.max_restarts)
+    if isinstance(most, bool) or not isinstance(most, int) or not 0 <= most <= 1000:
+        c.fail("[run]", "run.max_restarts", f"must be an integer in 0..1000, got {most!r}")
     if len(c.problems) > before:
         return None
-    settings = RunSettings(order, dt, t_end, tol, coupling, batch)
+    settings = RunSettings(order, dt, t_end, tol, coupling, batch, every, restart, most)
     return _check_grid(c, settings, "[run]")
 
 
@@ -292,6 +301,11 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
             c.number(changes, key, "command line", positive=True, prefix="--")
     if "coupling" in changes and changes["coupling"] not in COUPLINGS:
         c.fail("command line", "--coupling", f"must be one of {COUPLINGS}")
+    if "restart" in changes and changes["restart"] not in RESTART_POLICIES:
+        c.fail("command line", "--restart", f"must be one of {RESTART_POLICIES}")
+    for key in ("checkpoint_every", "max_restarts"):
+        if key in changes and not (isinstance(changes[key], int) and changes[key] >= 0):
+            c.fail("command line", "--" + key.replace("_", "-"), "must be an integer >= 0")
     if c.problems:
         raise TopologyError(c.problems)
     settings = _check_grid(c, replace(topo.settings, **changes), "command line")

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import queue
 import resource
 import time
 from dataclasses import dataclass
@@ -30,7 +31,7 @@ from agentd.core.closed_loop import NonFiniteState
 from agentd.core.node import AgentNode, build_node
 from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
-from agentd.formats import wire
+from agentd.formats import checkpoint, wire
 from agentd.runtime.lifecycle import emit, run_process, run_thread, say
 from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
@@ -65,6 +66,9 @@ class AgentOptions:
     end_timeout: float = 30.0
     progress_interval: float = 0.5
     drop_fraction: float = 0.0   # testing only: discard this share of received stage values
+    run_dir: str | None = None   # checkpoints go to <run_dir>/agent-<id>/; None: none
+    resume: bool = False         # start from the newest valid checkpoint there
+    tolerate_departures: bool = False   # restart policy on: a neighbour may leave and return
 
 
 class Agent:
@@ -79,6 +83,9 @@ class Agent:
         self._failure: BaseException | None = None
         self._recover_due = False
         self._discard = _Discarder(opts.drop_fraction, agent_id)
+        self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
+        self._catching_up = False
+        self.resumed_from: int | None = None
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack, loop: asyncio.AbstractEventLoop) -> None:
@@ -112,7 +119,8 @@ class Agent:
         in_alive = {wire.alive_key(run, j): j for j in self.in_nbrs}
 
         def on_change(key: str, alive: bool) -> None:
-            if not alive and key in in_alive and self._running:
+            if (not alive and key in in_alive and self._running
+                    and not self.opts.tolerate_departures):
                 self._abort(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
 
         self._running = False
@@ -182,12 +190,19 @@ class Agent:
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard
+        every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
         while not node.finished:
             value = outgoing()
             if value is not None:
                 put(encode(me, *value))
             j = missing()
             while j is not None:
+                if self._catching_up and not self._fetch(j, node.tag, wire.MAX_PER_QUERY):
+                    self._catching_up = False          # back at the neighbours' frontier
+                    continue
+                if self._catching_up:
+                    j = missing()
+                    continue
                 payload = rings[j].recv().payload.to_bytes()
                 if self._failure is not None:
                     raise self._failure
@@ -210,11 +225,15 @@ class Agent:
             advance()
             if node.batches_ready:
                 self._publish_batches()
+            if every and node.tag % every == 0 and not node.finished:
+                self._checkpoints.put((node.step, node.snapshot()))
 
-    def _fetch(self, j: str, tag: int) -> None:
-        """Ask in-neighbour j's served window for the values from `tag` on (lockstep thread)."""
+    def _fetch(self, j: str, tag: int, count: int = STAGES) -> int:
+        """Ask in-neighbour j's served window for `count` values from `tag` on (lockstep
+        thread); returns how many were new."""
+        got = 0
         replies = self.session.get(
-            f"{wire.window_key(self.opts.run_id, j)}/**?{wire.window_parameters(tag, STAGES)}",
+            f"{wire.window_key(self.opts.run_id, j)}/**?{wire.window_parameters(tag, count)}",
             consolidation=zenoh.ConsolidationMode.NONE, timeout=FETCH_TIMEOUT_S)
         for reply in replies:
             if reply.ok is None:
@@ -226,8 +245,30 @@ class Agent:
                 continue
             if self.node.deliver(j, value) is None:
                 self.recovered += 1
+                got += 1
             if self.node.conflict is not None:
                 raise ConflictingValues(self._conflict_text())
+        return got
+
+    def _write_checkpoints(self) -> None:
+        """Checkpoint writer (its own thread): snapshots from the lockstep, to disk."""
+        directory = checkpoint.agent_dir(self.opts.run_dir, self.id)
+        while (item := self._checkpoints.get()) is not None:
+            step, snapshot = item
+            checkpoint.write(directory, step, snapshot)
+
+    def _resume(self) -> None:
+        directory = checkpoint.agent_dir(self.opts.run_dir, self.id)
+        snapshot, refused = checkpoint.latest(directory)
+        for line in refused:
+            say(f"agent {self.id}: checkpoint refused: {line}")
+        if snapshot is None:
+            say(f"agent {self.id}: no usable checkpoint in {directory}; starting from t = 0")
+        else:
+            self.node.restore(snapshot)
+            self.resumed_from = self.node.step
+        self._catching_up = True
+        emit("resumed", id=self.id, step=self.resumed_from or 0)
 
     def _conflict_text(self) -> str:
         c = self.node.conflict
@@ -266,11 +307,15 @@ class Agent:
         try:
             async with asyncio.TaskGroup() as tg:
                 watch = tg.create_task(self._watch())
+                if self.opts.run_dir:
+                    tg.create_task(run_thread(self._write_checkpoints, f"checkpoints-{self.id}",
+                                              stop=lambda: self._checkpoints.put(None)))
                 try:
                     await run_thread(self._lockstep, f"lockstep-{self.id}",
                                      stop=lambda: self._abort(NeighbourLost("stopped")))
                 finally:
                     watch.cancel()
+                    self._checkpoints.put(None)
         except BaseExceptionGroup as group:
             raise group.exceptions[0] from None
         finally:
@@ -285,11 +330,9 @@ class Agent:
             for j in self.out_nbrs:
                 if wire.done_key(run, j) not in p.present and wire.alive_key(run, j) in p.present:
                     return False
-            if self.opts.record:
-                obs = wire.observer_alive_key(run) in p.present
-                if obs and wire.recorded_key(run, self.id) not in p.present:
-                    return False
-            return True
+            # A recorded run waits for the observer's confirmation even while the observer
+            # is away (paused, reconnecting, restarting), up to end_timeout.
+            return not self.opts.record or wire.recorded_key(run, self.id) in p.present
 
         return await p.wait_until(released, self.opts.end_timeout, poll=self._serve)
 
@@ -297,6 +340,8 @@ class Agent:
         loop = asyncio.get_running_loop()
         t0, cpu0 = time.perf_counter(), time.process_time()
         with contextlib.ExitStack() as stack:
+            if self.opts.resume:
+                self._resume()
             self._open(stack, loop)
             try:
                 await self._start_barrier()

@@ -16,7 +16,7 @@ import stat
 import sys
 from pathlib import Path
 
-from agentd.core.spec import Topology
+from agentd.core.spec import RunSettings, Topology
 from agentd.formats.topology import (
     DEFAULT_LIMITS,
     ID_PATTERN,
@@ -29,9 +29,12 @@ from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 4
-OVERRIDES = ("dt", "t_end", "tolerance", "coupling")
+OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
+             "checkpoint_every")
+TEXT_OVERRIDES = ("coupling", "restart")
+INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction")
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction", "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 
@@ -88,6 +91,12 @@ def _parser() -> argparse.ArgumentParser:
         g.add_argument("--tolerance", help="consensus tolerance on max|x_i - omega^T xbar|")
         g.add_argument("--coupling", help="exact (default: exchange at every RK4 stage) or hold "
                        "(exchange once per step, zero-order hold)")
+        g.add_argument("--restart", help="never (default) or on-failure: the launcher starts "
+                       "a failed or hung process again, which resumes from its checkpoint")
+        g.add_argument("--max-restarts", help="restarts per process before the run fails "
+                       "(default 3)")
+        g.add_argument("--checkpoint-every", help="steps between an agent's checkpoints "
+                       f"(default {RunSettings.checkpoint_every})")
         g.add_argument("--max-steps", type=count, default=None,
                        help=f"refuse runs longer than this (default {DEFAULT_LIMITS.max_steps})")
         g.add_argument("--max-agents", type=count, default=None,
@@ -109,6 +118,13 @@ def _parser() -> argparse.ArgumentParser:
     def child(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--run-id", required=True)
         sp.add_argument("--start-timeout", type=seconds, default=30.0)
+        sp.add_argument("--resume", action="store_true",
+                        help="continue from the newest checkpoint in --run-dir")
+        run_dir(sp)
+
+    def run_dir(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--run-dir", metavar="DIR",
+                        help="checkpoints and recording segments (default: runs/<run id>)")
 
     def testing(sp: argparse.ArgumentParser) -> None:
         # Testing only: agents discard this share of received stage values (recovered from
@@ -129,6 +145,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="seconds to wait for every process to be present (default 30)")
     force(sp)
     testing(sp)
+    run_dir(sp)
+    sp.add_argument("--resume", action="store_true",
+                    help="rejoin a running split run from this host's checkpoints (after "
+                         "this host's launcher and processes died; needs --run-id)")
     sp.add_argument("--quiet", action="store_true", help="no progress lines")
     sp.add_argument("--agents", metavar="IDS",
                     help="start only these agents here, comma-separated ('none' for none): "
@@ -176,11 +196,11 @@ def _topology(args: argparse.Namespace) -> Topology:
         raw = getattr(args, key)
         if raw is None:
             continue
-        if key == "coupling":
+        if key in TEXT_OVERRIDES:
             changes[key] = raw
             continue
         try:
-            changes[key] = float(raw)
+            changes[key] = int(raw) if key in INT_OVERRIDES else float(raw)
         except ValueError:
             raise TopologyError([f"{args.topology}: command line: --{key.replace('_', '-')}: "
                                  f"not a number: {raw!r}"]) from None
@@ -258,6 +278,22 @@ def _output_path(path: str | None, flag: str, args: argparse.Namespace,
         raise InputError(f"{path}: {flag}: not writable")
 
 
+def _run_dir(args: argparse.Namespace, run_id: str) -> str:
+    """The run directory (checkpoints): --run-dir, or runs/<run id> under the working
+    directory; created owner-only, must be writable."""
+    path = Path(args.run_dir) if args.run_dir else Path("runs") / run_id
+    try:
+        path.mkdir(parents=True, exist_ok=True, mode=0o700)
+    except OSError as exc:
+        raise InputError(f"{path}: --run-dir: cannot create: {exc.strerror}") from None
+    if not path.is_dir() or not os.access(path, os.W_OK | os.X_OK):
+        raise InputError(f"{path}: --run-dir: not a writable directory")
+    if args.resume and not any(path.glob("agent-*/ckpt-*.ckpt")):
+        print(f"warning: {path}: no checkpoints to resume from; agents start from t = 0",
+              file=sys.stderr)
+    return str(path.resolve())
+
+
 def _run_id(value: str | None) -> str | None:
     if value is not None and not ID_PATTERN.match(value):
         raise InputError(f"--run-id: {value!r}: use 1-64 letters, digits, '_' or '-'")
@@ -294,11 +330,15 @@ def cmd_launch(args: argparse.Namespace) -> int:
                          "same --run-id on every host")
     if args.expect_observer and args.record:
         raise InputError("--expect-observer: not with --record (the observer is here)")
-    opts = launcher.LaunchOptions(run_id=_run_id(args.run_id) or launcher.new_run_id(),
-                                  record=args.record, child_args=_child_args(args),
-                                  agents=agents, expect_observer=args.expect_observer,
+    if args.resume and not args.run_id:
+        raise InputError("--resume: needs the --run-id of the run to rejoin")
+    run_id = _run_id(args.run_id) or launcher.new_run_id()
+    args.run_dir = _run_dir(args, run_id)
+    opts = launcher.LaunchOptions(run_id=run_id, record=args.record,
+                                  child_args=_child_args(args), agents=agents,
+                                  expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
-                                  quiet=args.quiet)
+                                  quiet=args.quiet, resume=args.resume)
     return launcher.main(topo, opts, net)
 
 
@@ -371,7 +411,10 @@ def cmd_agent(args: argparse.Namespace) -> int:
         raise InputError(f"{args.topology}: --id: no agent {args.id!r} in the file")
     opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
                               start_timeout=args.start_timeout,
-                              drop_fraction=args.test_drop_fraction or 0.0)
+                              drop_fraction=args.test_drop_fraction or 0.0,
+                              run_dir=args.run_dir, resume=args.resume,
+                              tolerate_departures=(topo.settings.restart == "on-failure"
+                                                   or args.resume))
     return agent.main(topo, args.id, opts, _network(args))
 
 
@@ -380,7 +423,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
     topo = _topology(args)
     _output_path(args.out, "--out", args, replace=True)   # the launcher checked it
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
-                                    start_timeout=args.start_timeout)
+                                    start_timeout=args.start_timeout, resume=args.resume)
     return observer.main(topo, opts, _network(args))
 
 

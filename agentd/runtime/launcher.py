@@ -35,6 +35,7 @@ EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 1
 STOP_GRACE_S = 5.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
+HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
 
@@ -59,14 +60,18 @@ class LaunchOptions:
     start_timeout: float = 30.0
     json_path: str | None = None
     quiet: bool = False
+    resume: bool = False                   # this host's processes continue from checkpoints
 
 
 @dataclass
 class Child:
     name: str
     proc: asyncio.subprocess.Process
+    command: list[str] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     step: int = 0
+    heard: float = 0.0                     # monotonic time of its last output line
+    restarts: int = 0
 
 
 class Launcher:
@@ -82,15 +87,20 @@ class Launcher:
                 "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
                 *self.opts.child_args, *self.child_net.to_args(), *extra]
 
-    async def _spawn(self, name: str, cmd: list[str]) -> None:
-        proc = await asyncio.create_subprocess_exec(
+    async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process:
+        return await asyncio.create_subprocess_exec(
             *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
             stdin=asyncio.subprocess.DEVNULL, start_new_session=True,
             env={**os.environ, PARENT_ENV: str(os.getpid())})
-        self.children.append(Child(name, proc))
+
+    async def _spawn(self, name: str, cmd: list[str]) -> None:
+        if self.opts.resume:
+            cmd = [*cmd, "--resume"]
+        self.children.append(Child(name, await self._start(cmd), cmd, heard=time.monotonic()))
 
     async def _read_events(self, child: Child) -> None:
         async for line in lines(child.proc.stdout):
+            child.heard = time.monotonic()
             try:
                 event = json.loads(line)
             except ValueError:
@@ -107,8 +117,19 @@ class Launcher:
             self._say(f"[{child.name}] {line.decode(errors='replace').rstrip()}")
 
     async def _watch(self, child: Child) -> None:
-        await asyncio.gather(self._read_events(child), self._relay_stderr(child))
-        code = await child.proc.wait()
+        while True:
+            await asyncio.gather(self._read_events(child), self._relay_stderr(child))
+            code = await child.proc.wait()
+            if code == 0 or self._stop.is_set() or not self._may_restart(child, code):
+                break
+            child.restarts += 1
+            self._say(f"launcher: {child.name} {_ended(code)}; restarting it "
+                      f"({child.restarts} of {self.topo.settings.max_restarts}), it resumes "
+                      "from its checkpoint")
+            cmd = child.command if "--resume" in child.command else [*child.command,
+                                                                      "--resume"]
+            child.command, child.heard = cmd, time.monotonic()
+            child.proc = await self._start(cmd)
         if code == 0 or self._stop.is_set():
             return
         self.failed.append((child.name, code))
@@ -120,6 +141,31 @@ class Launcher:
         else:
             self._say(f"launcher: {child.name} exited with code {code}; stopping the run")
         self._stop.set()
+
+    def _may_restart(self, child: Child, code: int) -> bool:
+        s = self.topo.settings
+        if s.restart != "on-failure" or code in (EXIT_BAD_INPUT, EXIT_START_TIMEOUT):
+            return False
+        if child.restarts >= s.max_restarts:
+            self._say(f"launcher: {child.name} {_ended(code)} after {child.restarts} "
+                      "restarts (max_restarts); the run fails")
+            return False
+        return True
+
+    async def _watch_for_hangs(self) -> None:
+        """With restart = on-failure: a child silent for HUNG_AFTER_S (stopped, deadlocked:
+        a live agent or observer reports every 0.5 s) is killed, and so restarted."""
+        if self.topo.settings.restart != "on-failure":
+            return
+        while True:
+            await asyncio.sleep(0.5)
+            now = time.monotonic()
+            for c in self.children:
+                if c.proc.returncode is None and now - c.heard > HUNG_AFTER_S:
+                    self._say(f"launcher: {c.name} silent for {now - c.heard:.1f} s "
+                              "(stopped or hung); killing it")
+                    c.heard = now
+                    _signal_group(c.proc.pid, signal.SIGKILL)
 
     async def _collect_start_reports(self) -> None:
         def settled() -> bool:
@@ -195,6 +241,7 @@ class Launcher:
                               "run_id": self.opts.run_id})
             return EXIT_BAD_INPUT
         progress = asyncio.create_task(self._progress())
+        hangs = asyncio.create_task(self._watch_for_hangs())
         try:
             if self.net.is_lan:
                 clash = await self._already_running(hub)
@@ -222,6 +269,7 @@ class Launcher:
             stop.cancel()
         finally:
             progress.cancel()
+            hangs.cancel()
             if any(c.proc.returncode is None for c in self.children):
                 await self._terminate()
             hub.close()
@@ -358,6 +406,10 @@ async def lines(stream: asyncio.StreamReader):
             pending, skipping = b"", True
     if pending and not skipping:
         yield pending[:MAX_LINE]
+
+
+def _ended(code: int) -> str:
+    return f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
 
 
 def _signal_group(pid: int, sig: int) -> None:

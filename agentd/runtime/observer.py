@@ -12,6 +12,9 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import os
+import subprocess
+import sys
 import time
 from dataclasses import dataclass, field
 
@@ -19,7 +22,7 @@ import zenoh
 
 from agentd.core.samples import batch_count, batch_index
 from agentd.core.spec import Topology
-from agentd.formats import recording, wire
+from agentd.formats import recording, rrd, wire
 from agentd.runtime.lifecycle import emit, run_process, say
 from agentd.runtime.presence import Presence, post
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -27,6 +30,8 @@ from agentd.runtime.zenoh_config import NetworkOptions, open_session
 EXIT_OK, EXIT_INCOMPLETE = 0, 6
 RING_CAPACITY = 4096          # telemetry batches held between two polls
 ASK_AGAIN_S = 1.0             # how often missing batches are asked for
+MERGE_TIMEOUT_S = 120.0
+GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's lease is ~10 s)
 
 
 @dataclass(frozen=True)
@@ -36,6 +41,7 @@ class ObserverOptions:
     flush_interval: float = 1.0
     end_timeout: float = 60.0    # after all agents are done, longest wait for missing data
     start_timeout: float = 60.0
+    resume: bool = False         # a restarted observer: keep the segments written so far
 
 
 @dataclass
@@ -80,7 +86,7 @@ class Observer:
             c = batch.columns
             rec.final_state = {"x": c["x"][-1], "v": c["v"][-1], "zeta": c["zeta"][-1],
                                "theta_hat": list(batch.theta_hat[-batch.n_params:])}
-        self.scalars += recording.log_batch(self.rec, self.topo, batch)
+        self.scalars += recording.log_batch(self.rec, self.topo, batch, self.present)
         self._confirm(batch.agent)
 
     def _confirm(self, agent_id: str) -> None:
@@ -122,10 +128,14 @@ class Observer:
     async def _tick(self) -> None:
         """Record what arrived, flush, ask again for what is missing."""
         loop = asyncio.get_running_loop()
-        next_flush = next_ask = loop.time()
+        next_flush = next_ask = next_beat = loop.time()
         while True:
             self._drain()
             now = loop.time()
+            if now >= next_beat:                 # the launcher's sign of life
+                emit("progress", id="observer", step=sum(len(r.batches)
+                                                         for r in self.agents.values()))
+                next_beat = now + 0.5
             if now >= next_flush:
                 self.rec.flush(timeout_sec=5.0)
                 next_flush = now + self.opts.flush_interval
@@ -141,10 +151,12 @@ class Observer:
                                        self.opts.start_timeout)
         if not ok:
             return
-        # Until every agent is recorded completely or has gone away.
+        # Until every agent is recorded completely or has gone away for good: absent for
+        # longer than a Zenoh lease (a pause of ours, or of the network, looks like a
+        # departure of everybody until the links are back).
         await presence.wait_until(
-            lambda: all(r.confirmed or wire.alive_key(run, a) not in presence.present
-                        for a, r in self.agents.items()), float("inf"))
+            lambda: all(r.confirmed or presence.gone_for(wire.alive_key(run, a)) > GONE_AFTER_S
+                        for a, r in self.agents.items()), float("inf"), poll=lambda: None)
         # Keep `recorded` tokens up until the agents have seen them and left.
         await presence.wait_until(lambda: not set(alive) & presence.present,
                                   self.opts.end_timeout)
@@ -153,7 +165,7 @@ class Observer:
         self.loop = asyncio.get_running_loop()
         run = self.opts.run_id
         t0 = time.perf_counter()
-        self.rec = recording.open_recording(self.opts.path, self.topo, run)
+        self.rec = recording.open_recording(self._open_segment(), self.topo, run)
         try:
             with contextlib.ExitStack() as stack:
                 self.session = open_session(self.net)
@@ -180,11 +192,62 @@ class Observer:
             self.closing = True
             self.rec.flush()
             self.rec.disconnect()
+            self._merge_segments()
             self._report(time.perf_counter() - t0)
         complete = all(r.confirmed for r in self.agents.values())
         if not complete:
             say(f"observer: recording incomplete: {self._missing()}")
         return EXIT_OK if complete else EXIT_INCOMPLETE
+
+    def _open_segment(self) -> str:
+        """The file this observer writes: segment k of the recording. A restarted observer
+        reads the earlier segments and from then on writes only the (entity, step) rows
+        they lack, so the merged recording holds every row exactly once."""
+        path = self.opts.path
+        earlier = rrd.segments(path)
+        self.present: dict[str, set[int]] = {}
+        if not self.opts.resume:
+            for old in earlier:
+                old.unlink()
+            earlier = []
+        for seg in earlier:
+            try:
+                got = rrd.read(str(seg))
+            except Exception as exc:  # a segment cut short mid-write: use what we can
+                say(f"observer: segment {seg} unreadable ({exc}); its rows are fetched again")
+                continue
+            for entity, (steps, _) in got.series.items():
+                self.present.setdefault(entity, set()).update(steps.tolist())
+        size = self.topo.settings.telemetry_batch
+        n_steps = self.topo.settings.n_steps
+        for agent_id, rec in self.agents.items():
+            entities = [*recording.signal_paths(self.topo, agent_id), f"dropped/{agent_id}"]
+            for k in range(self.expected):
+                wanted = range(k * size, min((k + 1) * size, n_steps + 1))
+                if all(self.present.get(e, set()).issuperset(wanted) for e in entities):
+                    rec.batches.add(k)
+        return f"{path}.part{len(earlier)}" if earlier else f"{path}.part0"
+
+    def _merge_segments(self) -> None:
+        """Merge and compact the segments into the recording's own path (`rerun rrd
+        optimize`); on failure the segments stay, and agentd.formats.rrd.read reads them."""
+        parts = rrd.segments(self.opts.path)
+        target = self.opts.path
+        tmp = f"{target}.merging"
+        cmd = [sys.executable, "-m", "rerun", "rrd", "optimize", "--continue-on-error",
+               *map(str, parts), "-o", tmp]
+        try:
+            done = subprocess.run(cmd, capture_output=True, text=True, timeout=MERGE_TIMEOUT_S)
+        except (OSError, subprocess.TimeoutExpired) as exc:
+            say(f"observer: could not merge the recording's segments ({exc}); they stay")
+            return
+        if done.returncode != 0 or not os.path.exists(tmp):
+            say(f"observer: could not merge the recording's segments: "
+                f"{done.stderr.strip()[-300:]}; they stay")
+            return
+        os.replace(tmp, target)
+        for part in parts:
+            part.unlink(missing_ok=True)
 
     def _missing(self) -> dict[str, int]:
         return {a: self.expected - len(r.batches) for a, r in self.agents.items()

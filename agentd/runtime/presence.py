@@ -9,6 +9,7 @@ reported.
 from __future__ import annotations
 
 import asyncio
+import time
 from collections.abc import Callable, Iterable
 
 import zenoh
@@ -28,6 +29,7 @@ class Presence:
                  ) -> None:
         self.present: set[str] = set()
         self.seen: set[str] = set()          # keys that were present at some point
+        self._gone_since: dict[str, float] = {}   # key -> monotonic time it went away
         self._on_change = on_change
         self._changed = asyncio.Event()
         self._closed = False
@@ -45,11 +47,18 @@ class Presence:
         if alive:
             self.present.add(key)
             self.seen.add(key)
+            self._gone_since.pop(key, None)
         else:
             self.present.discard(key)
+            self._gone_since[key] = time.monotonic()
         self._changed.set()
         if self._on_change:
             self._on_change(key, alive)
+
+    def gone_for(self, key: str) -> float:
+        """Seconds since `key` went away (0 while present or never seen)."""
+        since = self._gone_since.get(key)
+        return 0.0 if since is None or key in self.present else time.monotonic() - since
 
     async def wait_until(self, condition: Callable[[], bool], timeout: float,
                          poll: Callable[[], None] | None = None) -> bool:
