@@ -8,6 +8,7 @@ whichever is there.
 
 from __future__ import annotations
 
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -45,7 +46,10 @@ def read(path: str) -> Recording:
         raise FileNotFoundError(path)
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     out = Recording()
-    chunks = (c for f in files for c in RrdReader(str(f)).stream().to_chunks())
+    with warnings.catch_warnings():     # a segment of a killed writer has no footer: expected
+        warnings.simplefilter("ignore")
+        readers = [RrdReader(str(f)) for f in files]
+    chunks = (c for r in readers for c in r.stream().to_chunks())
     for chunk in chunks:
         entity = chunk.entity_path.lstrip("/")
         batch = chunk.to_record_batch()

@@ -22,6 +22,7 @@ import asyncio
 import contextlib
 import queue
 import resource
+import shutil
 import time
 from dataclasses import dataclass
 
@@ -78,7 +79,10 @@ class Agent:
         self.node: AgentNode = build_node(topo, agent_id)
         self.in_nbrs = self.node.neighbours
         self.out_nbrs = topo.graph.out_neighbours(agent_id)
-        self.history = BatchHistory()
+        spill = (checkpoint.agent_dir(opts.run_dir, agent_id) / "telemetry.spill"
+                 if opts.run_dir else None)
+        self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
+                                    spill=spill)
         self.recovered = 0               # stage values fetched from a sender's window
         self._failure: BaseException | None = None
         self._recover_due = False
@@ -86,6 +90,7 @@ class Agent:
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
         self._catching_up = False
         self.resumed_from: int | None = None
+        self._next_beat = 0.0
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack, loop: asyncio.AbstractEventLoop) -> None:
@@ -147,6 +152,11 @@ class Agent:
     def _serve(self) -> None:
         serve_queries(self.window_q, self._window_replies)
         serve_queries(self.history_q, self.history.replies)
+        now = time.monotonic()
+        if now >= self._next_beat:               # the launcher's sign of life, every phase
+            self._next_beat = now + self.opts.progress_interval
+            emit("progress", id=self.id, step=self.node.step,
+                 steps=self.topo.settings.n_steps)
 
     def _window_replies(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
         first, count = wire.window_request(query.parameters)
@@ -180,8 +190,7 @@ class Agent:
     def _publish_batches(self) -> None:
         for batch in self.node.take_batches():
             payload = wire.encode_telemetry(batch)
-            index = batch.first // self.topo.settings.telemetry_batch
-            self.history.add(index, wire.batch_key(self.opts.run_id, self.id, index), payload)
+            self.history.add(batch.first // self.topo.settings.telemetry_batch, payload)
             self.telemetry_pub.put(payload)
 
     def _lockstep(self) -> None:
@@ -197,10 +206,11 @@ class Agent:
                 put(encode(me, *value))
             j = missing()
             while j is not None:
-                if self._catching_up and not self._fetch(j, node.tag, wire.MAX_PER_QUERY):
-                    self._catching_up = False          # back at the neighbours' frontier
-                    continue
                 if self._catching_up:
+                    # Resumed from a checkpoint: take the values we need from the senders'
+                    # windows in chunks until a chunk comes back short (their frontier).
+                    if self._fetch(j, node.tag, wire.MAX_PER_QUERY) < wire.MAX_PER_QUERY:
+                        self._catching_up = False
                     j = missing()
                     continue
                 payload = rings[j].recv().payload.to_bytes()
@@ -209,7 +219,7 @@ class Agent:
                 if payload == WAKE:
                     if self._recover_due:
                         self._recover_due = False
-                        self._fetch(j, node.tag)
+                        self._fetch(j, node.tag, wire.MAX_PER_QUERY)
                 elif not discard(payload):
                     try:
                         value = decode(payload, j)
@@ -220,7 +230,7 @@ class Agent:
                         if node.conflict is not None:
                             raise ConflictingValues(self._conflict_text())
                         if node.waits_after_gap(j):
-                            self._fetch(j, node.tag)
+                            self._fetch(j, node.tag, wire.MAX_PER_QUERY)
                 j = missing()
             advance()
             if node.batches_ready:
@@ -280,14 +290,10 @@ class Agent:
         loop = asyncio.get_running_loop()
         node, opts = self.node, self.opts
         last_tag, since, nudged = -1, loop.time(), loop.time()
-        next_progress = loop.time()
         while True:
             await asyncio.sleep(WATCH_TICK_S)
             self._serve()
             now = loop.time()
-            if now >= next_progress:
-                emit("progress", id=self.id, step=node.step, steps=self.topo.settings.n_steps)
-                next_progress = now + opts.progress_interval
             tag = node.tag
             if tag != last_tag:
                 last_tag, since, nudged = tag, now, now
@@ -340,6 +346,7 @@ class Agent:
         loop = asyncio.get_running_loop()
         t0, cpu0 = time.perf_counter(), time.process_time()
         with contextlib.ExitStack() as stack:
+            stack.callback(self.history.close)
             if self.opts.resume:
                 self._resume()
             self._open(stack, loop)
@@ -364,6 +371,8 @@ class Agent:
         if not released:
             say(f"agent {self.id}: end not confirmed within {self.opts.end_timeout:g} s "
                 "(out-neighbours not done or observer did not confirm)")
+        elif self.opts.run_dir:              # finished and recorded: nothing to resume
+            shutil.rmtree(checkpoint.agent_dir(self.opts.run_dir, self.id), ignore_errors=True)
         node = self.node
         emit("result", id=self.id, state=node.state, steps=node.integrator.step,
              dropped=node.dropped, drop_reasons=node.drop_reasons,

@@ -35,6 +35,9 @@ EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 1
 STOP_GRACE_S = 5.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
+# Exit codes a restart cannot mend: bad input, nobody at the start barrier, the end not
+# confirmed (its neighbours or the observer are gone).
+NOT_RESTARTED = (2, 3, 5)
 HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
@@ -144,7 +147,7 @@ class Launcher:
 
     def _may_restart(self, child: Child, code: int) -> bool:
         s = self.topo.settings
-        if s.restart != "on-failure" or code in (EXIT_BAD_INPUT, EXIT_START_TIMEOUT):
+        if s.restart != "on-failure" or code in NOT_RESTARTED:
             return False
         if child.restarts >= s.max_restarts:
             self._say(f"launcher: {child.name} {_ended(code)} after {child.restarts} "

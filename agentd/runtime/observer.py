@@ -180,6 +180,8 @@ class Observer:
                 stack.callback(lambda: [t.undeclare() for t in self.tokens])
                 self.tokens.append(self.session.liveliness().declare_token(
                     wire.observer_alive_key(run)))
+                for agent_id in self.agents:        # complete in earlier segments already
+                    self._confirm(agent_id)
                 async with asyncio.TaskGroup() as tg:
                     ticker = tg.create_task(self._tick())
                     try:

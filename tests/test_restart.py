@@ -1,0 +1,165 @@
+"""Crash, stall and restart: checkpoints on disk, and whole runs that lose processes (kill -9,
+SIGSTOP past the Zenoh lease) yet end bit-identical to an uninterrupted run."""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agentd.core.node import build_node
+from agentd.core.reference import simulate
+from agentd.formats import checkpoint, rrd
+from agentd.formats.recording import signal_paths
+from agentd.formats.topology import load, with_overrides
+
+from conftest import FIRST, SECOND
+
+
+def test_checkpoint_round_trip_is_bit_exact(tmp_path):
+    topo = with_overrides(load(SECOND), t_end=0.5)
+    node = build_node(topo, "2")
+    snap = node.snapshot()
+    snap["integrator"]["y"] = [2.666666666666667, -1.2345678901234567e-300, 5e-324]
+    path = checkpoint.write(tmp_path, 7, snap)
+    assert path.name == "ckpt-000000000007.ckpt"
+    assert checkpoint.decode(path.read_bytes()) == snap
+    assert oct(path.stat().st_mode & 0o777) and not list(tmp_path.glob("*.tmp"))
+
+
+def test_a_corrupt_or_truncated_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    snaps = {step: {"version": 1, "step": step} for step in (100, 200, 300)}
+    for step, snap in snaps.items():
+        checkpoint.write(tmp_path, step, snap)
+    newest = checkpoint.path_for(tmp_path, 300)
+    data = bytearray(newest.read_bytes())
+    data[-1] ^= 0xFF                                           # one flipped bit
+    newest.write_bytes(bytes(data))
+    checkpoint.path_for(tmp_path, 200).write_bytes(data[:20])  # truncated
+    got, refused = checkpoint.latest(tmp_path)
+    assert got == snaps[100]
+    assert len(refused) == 2 and "checksum mismatch" in refused[0]
+    assert "checksum mismatch" in refused[1] or "not an agentd" in refused[1]
+
+
+def test_only_the_newest_checkpoints_are_kept(tmp_path):
+    for step in range(10):
+        checkpoint.write(tmp_path, step, {"step": step})
+    assert sorted(p.name for p in tmp_path.glob("*.ckpt")) == [
+        f"ckpt-{s:012d}.ckpt" for s in range(10 - checkpoint.KEEP, 10)]
+    empty = tmp_path / "none"
+    empty.mkdir()
+    assert checkpoint.latest(empty) == (None, [])
+
+
+def pids_of(run_id: str, role: str) -> list[int]:
+    """Processes of this run whose command line has `role` ("observer" or "--id\\x00<k>")."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            cmd = Path(f"/proc/{pid}/cmdline").read_text()
+            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
+        except OSError:
+            continue
+        if run_id in cmd and role in cmd and " launch" not in cmd.replace("\0", " ") and \
+                state not in "ZT":
+            found.append(int(pid))
+    return found
+
+
+def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int) -> tuple[int, str, dict]:
+    """Launch with --restart on-failure; at random steps kill -9 three agents and the
+    observer, and SIGSTOP an agent (the launcher kills and restarts it after 5 s of silence,
+    before the 10 s Zenoh lease would have dropped it)."""
+    rng = random.Random(seed)
+    run_id = f"restart-{os.getpid()}-{seed}"
+    topo = load(path)
+    n = topo.settings.n_steps
+    plan = sorted(rng.sample(range(n // 10, 8 * n // 10, 97), 5))
+    victims = [("agent", "1"), ("agent", "3"), ("observer", ""), ("agent", "2"),
+               ("stop", "4")]
+    out = tmp_path / "r.json"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(path), "--restart", "on-failure",
+         "--record", str(tmp_path / "r.rrd"), "--json", str(out), "--run-id", run_id,
+         "--run-dir", str(tmp_path / "run"), *args],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    log = []
+    deadline = time.monotonic() + 400
+    for line in proc.stderr:
+        log.append(line)
+        if plan and line.startswith("step ") and int(line.split()[1].split("/")[0]) >= plan[0]:
+            plan.pop(0)
+            kind, who = victims.pop(0)
+            role = "observer" if kind == "observer" else f"--id\0{who}\0"
+            targets = pids_of(run_id, role)
+            assert targets, (kind, who, "".join(log[-20:]))
+            os.kill(targets[0], signal.SIGSTOP if kind == "stop" else signal.SIGKILL)
+        assert time.monotonic() < deadline, "".join(log[-30:])
+    proc.wait(timeout=60)
+    assert not plan, f"faults not all applied: {plan}"
+    return proc.returncode, "".join(log), json.loads(out.read_text())
+
+
+def assert_bit_identical(topo, data: dict, rec: Path) -> None:
+    reference = simulate(topo)
+    for a in topo.agents:
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id], a.id
+    recording = rrd.read(str(rec))
+    steps = np.arange(topo.settings.n_steps + 1)
+    for a in topo.agents:
+        for entity in signal_paths(topo, a.id):
+            assert np.array_equal(recording.steps(entity), steps), entity   # exactly once
+        log = reference.samples[a.id]
+        for field, entity in (("x", "x"), ("u", "u"), ("zeta", "zeta"), ("n_zeta", "N_zeta")):
+            assert np.array_equal(recording.values(f"{entity}/{a.id}"),
+                                  np.array(log.columns[field])), (a.id, field)
+    verify = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rec)],
+                            capture_output=True, text=True)
+    assert verify.returncode == 0, verify.stderr
+
+
+@pytest.mark.process
+@pytest.mark.slow
+@pytest.mark.parametrize(("path", "args"), [(FIRST, ()), (SECOND, ("--coupling", "hold"))],
+                         ids=["case1-exact", "case2-hold"])
+def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, tmp_path):
+    code, log, data = faulty_run(path, tmp_path, *args, seed=len(args))
+    # hold moves the consensus point by 1.8e-3, beyond the 1e-3 tolerance (README, hold)
+    reached = not args
+    assert code == (0 if reached else 1), log
+    assert log.count("restarting it") == 5, log
+    assert "silent for" in log and "Traceback" not in log
+    assert data["status"] == ("reached" if reached else "not-reached")
+    topo = load(path)
+    if args:
+        topo = with_overrides(topo, coupling="hold")
+    assert_bit_identical(topo, data, tmp_path / "r.rrd")
+    assert not list((tmp_path / "run").glob("agent-*/ckpt-*")), "checkpoints left"
+
+
+@pytest.mark.process
+def test_max_restarts_ends_the_run_with_a_clear_message(tmp_path):
+    """With max_restarts = 0 the first kill ends the run, naming the process."""
+    run_id = f"maxr-{os.getpid()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(FIRST), "--restart", "on-failure",
+         "--max-restarts", "0", "--run-id", run_id, "--run-dir", str(tmp_path / "run")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:
+        if line.startswith("step ") and not line.startswith("step 0/"):
+            break
+    os.kill(pids_of(run_id, "--id\x002\x00")[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 3
+    assert "agent 2 was killed by signal 9 after 0 restarts (max_restarts)" in err
