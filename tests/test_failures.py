@@ -15,6 +15,7 @@ from pathlib import Path
 import msgpack
 import numpy as np
 import pytest
+import zenoh
 
 from agentd.core.reference import simulate
 from agentd.formats import rrd, wire
@@ -115,13 +116,14 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
 
 
 @pytest.mark.slow
-def test_a_paused_observer_still_completes_the_recording(tmp_path):
-    t_end = "10"
-    topo = with_overrides(load(FIRST), t_end=float(t_end))
+def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_path):
+    """Paper case 1; the observer is stopped for 20 s (twice the lease) mid-run, then
+    continued: it reconnects, asks for every batch it lacks, and the run exits 0."""
+    topo = load(FIRST)
     rec = tmp_path / "paused.rrd"
     out = tmp_path / "r.json"
-    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--t-end",
-                             t_end, "--record", str(rec), "--json", str(out), "--quiet"],
+    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
+                             "--record", str(rec), "--json", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     observer = None
     deadline = time.monotonic() + 30
@@ -129,14 +131,16 @@ def test_a_paused_observer_still_completes_the_recording(tmp_path):
         observer = next(iter(children_with(proc.pid, "observer")), None)
         time.sleep(0.05)
     assert observer, "no observer process"
-    time.sleep(0.5)
+    time.sleep(3.0)
     os.kill(observer, signal.SIGSTOP)
-    time.sleep(5.0)
+    time.sleep(20.0)
     os.kill(observer, signal.SIGCONT)
-    _, err = proc.communicate(timeout=120)
-    assert proc.returncode == 1, err                            # completed, not yet reached
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err
     data = json.loads(out.read_text())
+    assert data["status"] == "reached"
     assert data["observer"]["missing_batches"] == {}, data["observer"]
+    assert data["observer"]["requests"] > 0                   # it did have to ask again
     assert_equals_reference(data, topo, rec)
 
 
@@ -213,3 +217,81 @@ def test_a_state_that_becomes_non_finite_stops_the_run_with_its_name(tmp_path):
     assert out["status"] == "failed"
     assert out["reasons"][0].startswith("agent 3: state became non-finite at step")
     assert time.monotonic() - t0 < 30
+
+
+def test_a_query_flood_neither_stalls_the_run_nor_goes_unanswered(tmp_path):
+    """300 history and 300 window queries at agent 2 during a LAN-mode run: each is answered
+    with one reply per item, on the item's own key, and the run is unchanged."""
+    t_end = "3"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    run_id = f"queries-{os.getpid()}"
+    endpoint = free_loopback_endpoint()
+    got: dict[str, set[str]] = {"history": set(), "window": set()}
+    stop = threading.Event()
+
+    def ask() -> None:
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        try:
+            deadline = time.monotonic() + 60
+            while not stop.is_set() and time.monotonic() < deadline:
+                if any(r.ok for r in session.liveliness().get(wire.alive_key(run_id, "2"),
+                                                              timeout=0.5)):
+                    break
+            for k in range(300):
+                for kind, selector in (
+                        ("history", f"{wire.history_key(run_id, '2')}/**?"
+                                    f"{wire.history_parameters([0, 1, 2])}"),
+                        ("window", f"{wire.window_key(run_id, '2')}/**?"
+                                   f"{wire.window_parameters(4 * k, 8)}")):
+                    for reply in session.get(selector, timeout=2.0,
+                                             consolidation=zenoh.ConsolidationMode.NONE):
+                        if reply.ok is not None:
+                            got[kind].add(str(reply.ok.key_expr))
+        finally:
+            session.close()
+
+    asker = threading.Thread(target=ask)
+    asker.start()
+    try:
+        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
+                              "--listen", endpoint)
+    finally:
+        stop.set()
+        asker.join(timeout=120)
+    assert result.returncode == 1, result.stderr
+    assert_equals_reference(data, topo)
+    assert wire.batch_key(run_id, "2", 0) in got["history"]   # served during the run
+    assert len(got["window"]) > 8                       # distinct keys: nothing merged
+
+
+def test_a_second_run_with_the_same_run_id_is_refused(tmp_path):
+    run_id = f"twice-{os.getpid()}"
+    endpoint = free_loopback_endpoint()
+    first = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--run-id",
+                              run_id, "--listen", endpoint, "--quiet", "--t-end", "30"],
+                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while not children_with(first.pid, "--id\x004"):
+            assert time.monotonic() < deadline
+            time.sleep(0.1)
+        time.sleep(1.0)
+        second = agentd("launch", FIRST, "--run-id", run_id, "--connect", endpoint,
+                        "--quiet", timeout=60)
+        assert second.returncode == 2, second.stderr
+        assert f"run id {run_id} is already in use" in second.stderr
+        assert "agent 1" in second.stderr and "Traceback" not in second.stderr
+    finally:
+        first.send_signal(signal.SIGINT)
+        first.communicate(timeout=60)
+
+
+def test_listen_on_a_port_in_use_is_refused_before_anything_starts():
+    import socket
+    with socket.socket() as busy:
+        busy.bind(("127.0.0.1", 0))
+        busy.listen()
+        port = busy.getsockname()[1]
+        result = agentd("launch", FIRST, "--listen", f"tcp/127.0.0.1:{port}", timeout=60)
+    assert result.returncode == 2, result.stderr
+    assert f"--listen: tcp/127.0.0.1:{port}: port in use" in result.stderr

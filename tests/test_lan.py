@@ -276,3 +276,44 @@ def test_observer_alone_on_a_host_with_a_users_zenoh_config(lan, tmp_path):
     recording = rrd.read(str(tmp_path / "o.rrd"))
     for agent in topo.agents:
         assert len(recording.steps(f"x/{agent.id}")) == topo.settings.n_steps + 1
+
+
+def test_a_host_that_died_resumes_from_its_checkpoints(lan, tmp_path):
+    """Host B (agents 3, 4 and the observer) loses every process mid-run; `--resume` on
+    host B rejoins the rest of the run, which ends bit-identical and completely recorded."""
+    net = lan(2)
+    run_id = f"resume-{os.getpid()}"
+    t_end = "60"
+    topo = with_overrides(load(FIRST), t_end=float(t_end))
+    listen = f"tcp/{net.addresses[0]}:7447"
+    common = ["launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--restart",
+              "on-failure", "--checkpoint-every", "200", "--quiet"]
+    first = net.run(0, *common, "--agents", "1,2", "--listen", listen, "--expect-observer",
+                    "--run-dir", str(tmp_path / "run-a"), "--json", str(tmp_path / "a.json"),
+                    log=tmp_path / "a")
+    rec = tmp_path / "lan.rrd"
+    host_b = [*common, "--agents", "3,4", "--connect", listen, "--record", str(rec),
+              "--run-dir", str(tmp_path / "run-b"), "--json", str(tmp_path / "b.json")]
+    second = net.run(1, *host_b, log=tmp_path / "b")
+    deadline = time.monotonic() + 60
+    while not list((tmp_path / "run-b").glob("agent-3/ckpt-*.ckpt")):
+        assert time.monotonic() < deadline, text(tmp_path / "b.err")
+        time.sleep(0.05)
+    time.sleep(1.0)
+    for pid in subprocess.run(["ip", "netns", "pids", net.hosts[1]], capture_output=True,
+                              text=True).stdout.split():
+        subprocess.run(["kill", "-9", pid], capture_output=True)       # host B is gone
+    second.wait(timeout=30)
+    assert second.returncode == -9
+    resumed = net.run(1, *host_b, "--resume", "--force", log=tmp_path / "c")
+    codes = finish([first, resumed])
+    assert codes == [0, 1], (text(tmp_path / "a.err"), text(tmp_path / "c.err"))
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert_matches_reference(b, topo, {i: r["state"] for i, r in
+                                       {**a["agents"], **b["agents"]}.items()})
+    recording = rrd.read(str(rec))
+    steps = np.arange(topo.settings.n_steps + 1)
+    for agent in topo.agents:
+        for entity in signal_paths(topo, agent.id):
+            assert np.array_equal(recording.steps(entity), steps), entity
