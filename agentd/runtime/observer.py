@@ -17,6 +17,7 @@ import subprocess
 import sys
 import time
 from dataclasses import dataclass, field
+from pathlib import Path
 
 import zenoh
 
@@ -236,8 +237,9 @@ class Observer:
         parts = rrd.segments(self.opts.path)
         target = self.opts.path
         tmp = f"{target}.merging"
-        cmd = [sys.executable, "-m", "rerun", "rrd", "optimize", "--continue-on-error",
-               *map(str, parts), "-o", tmp]
+        native = Path(sys.executable).with_name("rerun")      # the CLI rerun-sdk installs
+        cli = [str(native)] if native.exists() else [sys.executable, "-m", "rerun"]
+        cmd = [*cli, "rrd", "optimize", "--continue-on-error", *map(str, parts), "-o", tmp]
         try:
             done = subprocess.run(cmd, capture_output=True, text=True, timeout=MERGE_TIMEOUT_S)
         except (OSError, subprocess.TimeoutExpired) as exc:
