@@ -14,7 +14,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
+import signal
 import statistics
 import subprocess
 import sys
@@ -66,7 +68,8 @@ def launch(path: Path, *args: str) -> dict:
         out = Path(tmp) / "run.json"
         t0 = time.perf_counter()
         proc = subprocess.run([sys.executable, "-m", "agentd", "launch", str(path), "--quiet",
-                               "--json", str(out), "--start-timeout", "120", *args],
+                               "--json", str(out), "--start-timeout", "120",
+                               "--run-dir", str(Path(tmp) / "run"), *args],
                               capture_output=True, text=True, timeout=1800)
         wall = time.perf_counter() - t0
         if proc.returncode not in (0, 1):
@@ -86,6 +89,43 @@ def launch(path: Path, *args: str) -> dict:
             "rss_mb": max(a["rss_mb"] for a in agents), "startup_s": data["startup_s"],
             "reached": data["summary"]["reached"], "observer": data.get("observer"),
             "final": {i: a["state"] for i, a in data["agents"].items()}}
+
+
+def recovery(path: Path, t_end: str, kill_at: int) -> dict:
+    """kill -9 of agent 2 at step `kill_at` under --restart on-failure: seconds from the kill
+    until the restarted agent is back in lockstep (its catch-up from the neighbours' windows
+    is over), and the run's total wall time."""
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run.json"
+        t0 = time.perf_counter()
+        proc = subprocess.Popen(
+            [sys.executable, "-m", "agentd", "launch", str(path), "--t-end", t_end, "--json",
+             str(out), "--restart", "on-failure", "--run-dir", str(Path(tmp) / "run")],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+        killed = None
+        for line in proc.stderr:
+            if killed is None and line.startswith("step ") and \
+                    int(line.split()[1].split("/")[0]) >= kill_at:
+                victim = _child(proc.pid, "--id\x002\x00")
+                killed = time.time()
+                os.kill(victim, signal.SIGKILL)
+        proc.wait(timeout=600)
+        data = json.loads(out.read_text())
+    agent = data["agents"]["2"]
+    return {"recovery_s": agent["caught_up_wall"] - killed, "resumed_from": agent["resumed_from"],
+            "wall_s": time.perf_counter() - t0, "status": data["status"]}
+
+
+def _child(parent: int, text: str) -> int:
+    for pid in os.listdir("/proc"):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text()
+            if int(stat.rsplit(")", 1)[1].split()[1]) == parent and \
+                    text in Path(f"/proc/{pid}/cmdline").read_text():
+                return int(pid)
+        except (OSError, ValueError):
+            continue
+    raise RuntimeError(f"no child of {parent} with {text!r}")
 
 
 def write_topology(tmp: Path, data: dict) -> Path:
@@ -213,6 +253,16 @@ def main() -> None:
                                                   - topo.predicted_consensus())
                                               for i in finals["exact"])})
 
+        if not a.quick:
+            log("checkpoints and restart (paper case 1, t_end = 100 s)")
+            results["restart"] = {
+                "t_end": 100.0,
+                "checkpoints": [{"every": k, "reps": repeat(reps, lambda k=k: launch(
+                    PAPER[1], "--t-end", "100", "--checkpoint-every", str(k)))}
+                    for k in (0, 100, 500)],
+                "recovery": repeat(reps, lambda: recovery(PAPER[1], "100", 4000)),
+            }
+
         if a.full:
             log("paper cases end to end, recorded")
             results["paper"] = []
@@ -315,6 +365,24 @@ def write_markdown(r: dict, path: Path) -> None:
     for c in r["centralised"]:
         lines.append(f"| {c['solver']} | {c['agents']} | "
                      f"{fmt(stats([x['agent_steps_per_s'] for x in c['reps']]))} |")
+
+    if "restart" in r:
+        rs = r["restart"]
+        base = stats([x["run_s"] for x in rs["checkpoints"][0]["reps"]])
+        lines += ["", f"## 6. Checkpoints and restart (paper case 1, t_end = {rs['t_end']:g} s, "
+                  "exact, not recorded)", "",
+                  "| checkpoint every (steps) | run s | overhead vs none |", "|---|---|---|"]
+        for c in rs["checkpoints"]:
+            st = stats([x["run_s"] for x in c["reps"]])
+            over = "" if c["every"] == 0 else f"{100 * (st['median'] / base['median'] - 1):+.1f} %"
+            lines.append(f"| {c['every'] or 'none'} | {fmt(st)} | {over} |")
+        rec = stats([x["recovery_s"] for x in rs["recovery"]])
+        lines += ["", "| kill -9 of agent 2 at step 4000, --restart on-failure | seconds |",
+                  "|---|---|",
+                  f"| recovery: kill to back in lockstep (median [min, max]) | {fmt(rec)} |",
+                  "| resumed from step | "
+                  + ", ".join(str(x["resumed_from"]) for x in rs["recovery"]) + " |",
+                  f"| run status | {', '.join(x['status'] for x in rs['recovery'])} |"]
 
     if "paper" in r:
         lines += ["", "## 5. The paper's cases end to end (launcher, exact, recorded)", "",

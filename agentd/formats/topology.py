@@ -250,8 +250,9 @@ def _settings(c: _Checker, run: dict) -> RunSettings | None:
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         c.fail("[run]", "run.telemetry_batch", f"must be an integer >= 1, got {batch!r}")
     every = run.get("checkpoint_every", RunSettings.checkpoint_every)
-    if isinstance(every, bool) or not isinstance(every, int) or not 1 <= every <= 100_000:
-        c.fail("[run]", "run.checkpoint_every", f"must be an integer in 1..100000, got {every!r}")
+    if isinstance(every, bool) or not isinstance(every, int) or not 0 <= every <= 100_000:
+        c.fail("[run]", "run.checkpoint_every", f"must be an integer in 0..100000 (0: no "
+                                                f"checkpoints), got {every!r}")
     restart = run.get("restart", "never")
     if restart not in RESTART_POLICIES:
         c.fail("[run]", "run.restart", f"must be one of {RESTART_POLICIES}, got {restart!r}")

@@ -91,6 +91,7 @@ class Agent:
         self._catching_up = False
         self.resumed_from: int | None = None
         self._next_beat = 0.0
+        self.caught_up_wall: float | None = None   # when a resumed agent was back in step
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack, loop: asyncio.AbstractEventLoop) -> None:
@@ -211,6 +212,7 @@ class Agent:
                     # windows in chunks until a chunk comes back short (their frontier).
                     if self._fetch(j, node.tag, wire.MAX_PER_QUERY) < wire.MAX_PER_QUERY:
                         self._catching_up = False
+                        self.caught_up_wall = time.time()
                     j = missing()
                     continue
                 payload = rings[j].recv().payload.to_bytes()
@@ -377,6 +379,7 @@ class Agent:
         emit("result", id=self.id, state=node.state, steps=node.integrator.step,
              dropped=node.dropped, drop_reasons=node.drop_reasons,
              recovered=self.recovered, discarded=self._discard.count,
+             resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
              run_s=t_run, run_cpu_s=run_cpu, cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return EXIT_OK if released else EXIT_END_TIMEOUT

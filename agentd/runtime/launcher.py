@@ -33,6 +33,7 @@ from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
 STOP_GRACE_S = 5.0
+OBSERVER_GRACE_S = 20.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
 # Exit codes a restart cannot mend: bad input, nobody at the start barrier, the end not
@@ -203,20 +204,22 @@ class Launcher:
                   flush=True)
 
     async def _terminate(self) -> None:
-        """SIGTERM to every child still running; SIGKILL after a grace period."""
+        """SIGTERM to every child still running; SIGKILL after a grace period (longer for
+        the observer, which merges its recording's segments on the way out)."""
         alive = [c for c in self.children if c.proc.returncode is None]
         for c in alive:
             _signal_group(c.proc.pid, signal.SIGTERM)
-        try:
-            await asyncio.wait_for(asyncio.gather(*(c.proc.wait() for c in alive)),
-                                   STOP_GRACE_S)
-        except TimeoutError:
-            for c in alive:
-                if c.proc.returncode is None:
-                    self._say(f"launcher: {c.name} did not stop within {STOP_GRACE_S:g} s; "
-                              "killed")
-                    _signal_group(c.proc.pid, signal.SIGKILL)
-            await asyncio.gather(*(c.proc.wait() for c in alive))
+
+        async def stop(c: Child) -> None:
+            grace = OBSERVER_GRACE_S if c.name == "observer" else STOP_GRACE_S
+            try:
+                await asyncio.wait_for(c.proc.wait(), grace)
+            except TimeoutError:
+                self._say(f"launcher: {c.name} did not stop within {grace:g} s; killed")
+                _signal_group(c.proc.pid, signal.SIGKILL)
+                await c.proc.wait()
+
+        await asyncio.gather(*(stop(c) for c in alive))
 
     def _interrupt(self) -> None:
         if not self.interrupted:
