@@ -3,9 +3,11 @@ running the real `agentd` command line in a subprocess."""
 
 from __future__ import annotations
 
+import json
 import os
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -43,3 +45,48 @@ def agentd(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProces
     env = {**os.environ, "PYTHONUNBUFFERED": "1"}
     return subprocess.run([sys.executable, "-m", "agentd", *map(str, args)],
                           capture_output=True, text=True, timeout=timeout, env=env, **kw)
+
+
+def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 400):
+    """`agentd launch ... --json --quiet`: the completed process and the JSON it wrote."""
+    out = tmp_path / "result.json"
+    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
+    data = json.loads(out.read_text()) if out.exists() else None
+    return result, data
+
+
+def processes(text: str, parent: int | None = None) -> list[int]:
+    """Running (not zombie, not stopped) processes whose command line contains `text`
+    (NUL-separated arguments), optionally only the children of `parent`."""
+    found = []
+    for pid in os.listdir("/proc"):
+        if not pid.isdigit():
+            continue
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if text in cmdline and stat[0] not in "ZT" and (parent is None
+                                                        or int(stat[1]) == parent):
+            found.append(int(pid))
+    return found
+
+
+def wait_until_alive(session, key: str, stop=None, timeout: float = 60) -> None:
+    """Poll a liveliness token until it is present (a test's own Zenoh session)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not (stop and stop.is_set()):
+        if any(r.ok for r in session.liveliness().get(key, timeout=0.5)):
+            return
+        time.sleep(0.05)
+
+
+def assert_every_step_recorded(recording, topo) -> None:
+    import numpy as np
+
+    from agentd.formats.recording import signal_paths
+    steps = np.arange(topo.settings.n_steps + 1)
+    for agent in topo.agents:
+        for entity in signal_paths(topo, agent.id):
+            assert np.array_equal(recording.steps(entity), steps), entity

@@ -19,21 +19,22 @@ import zenoh
 
 from agentd.core.reference import simulate
 from agentd.formats import rrd, wire
-from agentd.formats.recording import signal_paths
 from agentd.formats.topology import load, to_toml, with_overrides
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-from conftest import FIRST, SECOND, agentd, shipped
+from conftest import (
+    FIRST,
+    SECOND,
+    agentd,
+    assert_every_step_recorded,
+    launch,
+    processes,
+    shipped,
+    wait_until_alive,
+)
 
 pytestmark = pytest.mark.process
-
-
-def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 300):
-    out = tmp_path / "result.json"
-    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
-    data = json.loads(out.read_text()) if out.exists() else None
-    return result, data
 
 
 def assert_equals_reference(data: dict, topo, rec: Path | None = None) -> None:
@@ -42,12 +43,24 @@ def assert_equals_reference(data: dict, topo, rec: Path | None = None) -> None:
         assert data["agents"][a.id]["state"] == reference.final_state[a.id], a.id
     if rec is not None:
         recording = rrd.read(str(rec))
-        steps = np.arange(topo.settings.n_steps + 1)
+        assert_every_step_recorded(recording, topo)
         for a in topo.agents:
-            for entity in signal_paths(topo, a.id):
-                assert np.array_equal(recording.steps(entity), steps), entity
             assert np.array_equal(recording.values(f"x/{a.id}"),
                                   np.array(reference.samples[a.id].columns["x"]))
+
+
+def launch_alongside(body, stop: threading.Event, tmp_path: Path, t_end: str, run_id: str,
+                     endpoint: str):
+    """Paper case 1 in LAN mode on a loopback endpoint while `body` (a rogue or a
+    querier with its own Zenoh session) runs in a thread; the thread is stopped after."""
+    worker = threading.Thread(target=body)
+    worker.start()
+    try:
+        return launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
+                      "--listen", endpoint)
+    finally:
+        stop.set()
+        worker.join(timeout=120)
 
 
 @pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])
@@ -80,11 +93,7 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
         garbage = msgpack.packb({"ver": 7, "id": "1"})
         deadline = time.monotonic() + 60
         try:
-            while not stop.is_set() and time.monotonic() < deadline:     # agent 4 is up
-                if any(r.ok for r in session.liveliness().get(wire.alive_key(run_id, "4"),
-                                                              timeout=0.5)):
-                    break
-                time.sleep(0.05)
+            wait_until_alive(session, wire.alive_key(run_id, "4"), stop)
             while not stop.is_set() and sent["n"] < 60_000 and time.monotonic() < deadline:
                 k = sent["n"]
                 pub.put(wire.encode_stage("1", k % 50, k % 4, 99.0, 0.0) if k % 3 else garbage)
@@ -93,14 +102,7 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
             pub.undeclare()
             session.close()
 
-    flooder = threading.Thread(target=flood)
-    flooder.start()
-    try:
-        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                              "--listen", endpoint)
-    finally:
-        stop.set()
-        flooder.join(timeout=60)
+    result, data = launch_alongside(flood, stop, tmp_path, t_end, run_id, endpoint)
     assert sent["n"] >= 10_000, sent
     assert "Traceback" not in result.stderr
     # Well-formed forgeries on a neighbour's key cannot be told apart from the neighbour
@@ -145,18 +147,7 @@ def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_pat
 
 
 def children_with(parent: int, text: str) -> list[int]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text()
-            cmd = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if int(stat.rsplit(")", 1)[1].split()[1]) == parent and text in cmd:
-            found.append(int(pid))
-    return found
+    return processes(text, parent)
 
 
 def running(pids: list[int]) -> list[int]:
@@ -232,11 +223,7 @@ def test_a_query_flood_neither_stalls_the_run_nor_goes_unanswered(tmp_path):
     def ask() -> None:
         session = open_session(NetworkOptions(connect=(endpoint,)))
         try:
-            deadline = time.monotonic() + 60
-            while not stop.is_set() and time.monotonic() < deadline:
-                if any(r.ok for r in session.liveliness().get(wire.alive_key(run_id, "2"),
-                                                              timeout=0.5)):
-                    break
+            wait_until_alive(session, wire.alive_key(run_id, "2"), stop)
             for k in range(300):
                 for kind, selector in (
                         ("history", f"{wire.history_key(run_id, '2')}/**?"
@@ -250,14 +237,7 @@ def test_a_query_flood_neither_stalls_the_run_nor_goes_unanswered(tmp_path):
         finally:
             session.close()
 
-    asker = threading.Thread(target=ask)
-    asker.start()
-    try:
-        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                              "--listen", endpoint)
-    finally:
-        stop.set()
-        asker.join(timeout=120)
+    result, data = launch_alongside(ask, stop, tmp_path, t_end, run_id, endpoint)
     assert result.returncode == 1, result.stderr
     assert_equals_reference(data, topo)
     assert wire.batch_key(run_id, "2", 0) in got["history"]   # served during the run

@@ -13,15 +13,13 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from agentd.core.reference import simulate
 from agentd.formats import rrd
-from agentd.formats.recording import signal_paths
 from agentd.formats.topology import load, with_overrides
 
-from conftest import FIRST, ROOT, SECOND
+from conftest import FIRST, ROOT, SECOND, assert_every_step_recorded
 
 pytestmark = pytest.mark.process
 
@@ -166,11 +164,7 @@ def test_two_hosts_explicit_endpoints_bit_identical_and_recorded(lan, tmp_path):
     assert "consensus NOT reached" in text(tmp_path / "b.out")
     assert_matches_reference(b, topo, {i: r["state"] for i, r in
                                        {**a["agents"], **b["agents"]}.items()})
-    recording = rrd.read(str(rec))
-    steps = np.arange(topo.settings.n_steps + 1)
-    for agent in topo.agents:
-        for entity in signal_paths(topo, agent.id):
-            assert np.array_equal(recording.steps(entity), steps), entity
+    assert_every_step_recorded(rrd.read(str(rec)), topo)
 
 
 def test_three_hosts_through_a_delaying_relay(lan, tmp_path):
@@ -312,8 +306,4 @@ def test_a_host_that_died_resumes_from_its_checkpoints(lan, tmp_path):
     b = json.loads((tmp_path / "b.json").read_text())
     assert_matches_reference(b, topo, {i: r["state"] for i, r in
                                        {**a["agents"], **b["agents"]}.items()})
-    recording = rrd.read(str(rec))
-    steps = np.arange(topo.settings.n_steps + 1)
-    for agent in topo.agents:
-        for entity in signal_paths(topo, agent.id):
-            assert np.array_equal(recording.steps(entity), steps), entity
+    assert_every_step_recorded(rrd.read(str(rec)), topo)

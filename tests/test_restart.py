@@ -21,7 +21,7 @@ from agentd.formats import checkpoint, rrd
 from agentd.formats.recording import signal_paths
 from agentd.formats.topology import load, with_overrides
 
-from conftest import FIRST, SECOND
+from conftest import FIRST, SECOND, processes
 
 
 def test_checkpoint_round_trip_is_bit_exact(tmp_path):
@@ -61,20 +61,9 @@ def test_only_the_newest_checkpoints_are_kept(tmp_path):
 
 
 def pids_of(run_id: str, role: str) -> list[int]:
-    """Processes of this run whose command line has `role` ("observer" or "--id\\x00<k>")."""
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmd = Path(f"/proc/{pid}/cmdline").read_text()
-            state = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()[0]
-        except OSError:
-            continue
-        if run_id in cmd and role in cmd and " launch" not in cmd.replace("\0", " ") and \
-                state not in "ZT":
-            found.append(int(pid))
-    return found
+    """Agent or observer processes of this run whose command line has `role`."""
+    return [p for p in processes(role) if p in processes(run_id)
+            and "\0launch\0" not in Path(f"/proc/{p}/cmdline").read_text()]
 
 
 def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int) -> tuple[int, str, dict]:

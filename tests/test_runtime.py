@@ -23,30 +23,13 @@ from agentd.formats.topology import load, with_overrides
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-from conftest import FIRST, SECOND, agentd
+from conftest import FIRST, SECOND, agentd, launch, processes
 
 pytestmark = pytest.mark.process
 
 
-def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 400):
-    out = tmp_path / "result.json"
-    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
-    data = json.loads(out.read_text()) if out.exists() else None
-    return result, data
-
-
 def processes_with(text: str) -> list[int]:
-    found = []
-    for pid in os.listdir("/proc"):
-        if not pid.isdigit():
-            continue
-        try:
-            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
-        except OSError:
-            continue
-        if text in cmdline:
-            found.append(int(pid))
-    return found
+    return processes(text)
 
 
 @pytest.mark.slow

@@ -138,7 +138,7 @@ def write_topology(tmp: Path, data: dict) -> Path:
 
 def observer_run(path: Path, tmp: Path) -> dict:
     rec = tmp / "observer.rrd"
-    r = launch(path, "--record", str(rec))
+    r = launch(path, "--record", str(rec), "--force")
     topo = load(path)
     recording = rrd.read(str(rec))
     expected = sum(len(signal_paths(topo, a.id)) for a in topo.agents) * \
@@ -269,7 +269,7 @@ def main() -> None:
             for order in (1, 2):
                 rec = tmp / f"paper{order}.rrd"
                 results["paper"].append({"order": order, "reps": repeat(
-                    reps, lambda o=order, r=rec: launch(PAPER[o], "--record", str(r)))})
+                    reps, lambda o=order, r=rec: launch(PAPER[o], "--record", str(r), "--force"))})
 
     results["bench_wall_s"] = time.perf_counter() - t_begin
     text = json.dumps(results, indent=1, default=str)

@@ -33,23 +33,61 @@ def signal_paths(topo: Topology, agent_id: str) -> list[str]:
     return [f"{n}/{agent_id}" for n in names] + theta_paths(agent_id, n_params)
 
 
+# One colour per agent, by its position in the topology, in every panel and every plot
+# (matplotlib's tab10, then tab20's other shades).
+PALETTE = ["#1f77b4", "#ff7f0e", "#2ca02c", "#d62728", "#9467bd", "#8c564b", "#e377c2",
+           "#7f7f7f", "#bcbd22", "#17becf", "#aec7e8", "#ffbb78", "#98df8a", "#ff9896",
+           "#c5b0d5", "#c49c94", "#f7b6d2", "#c7c7c7", "#dbdb8d", "#9edae5"]
+TIMELINE = "sim_time"
+
+
+def agent_colour(index: int) -> str:
+    return PALETTE[index % len(PALETTE)]
+
+
+def _rgb(colour: str) -> tuple[int, int, int]:
+    return tuple(int(colour[k:k + 2], 16) for k in (1, 3, 5))
+
+
+def whole_run() -> rr.TimeRange:
+    """Both ends unbounded: a plot shows the whole run, not a window around the cursor."""
+    return rr.TimeRange(start=rr.TimeRangeBoundary.infinite(),
+                        end=rr.TimeRangeBoundary.infinite())
+
+
+def _series_view(origin: str, name: str) -> rrb.TimeSeriesView:
+    return rrb.TimeSeriesView(origin=origin, name=name,
+                              axis_x=rrb.archetypes.TimeAxis(view_range=whole_run()))
+
+
 def blueprint(topo: Topology) -> rrb.Blueprint:
+    """The paper's figures in a 2 x 2 grid over the whole run on the sim_time timeline
+    (positions, velocities or PI errors, estimates, Nussbaum parameters), the other signals
+    and the graph in tabs."""
     second = topo.settings.order == 2
-    figures = [rrb.TimeSeriesView(origin="/x", name="positions x_i")]
+    figures = [_series_view("/x", "positions x_i"),
+               _series_view("/v", "velocities v_i") if second
+               else _series_view("/z", "PI errors z_i"),
+               _series_view("/theta_hat", "estimates θ̂_i"),
+               _series_view("/zeta", "Nussbaum ζ_i")]
+    details = [rrb.GraphView(origin="/graph", name="graph")]
     if second:
-        figures.append(rrb.TimeSeriesView(origin="/v", name="velocities v_i"))
-    figures += [rrb.TimeSeriesView(origin="/theta_hat", name="estimates theta_hat_i"),
-                rrb.TimeSeriesView(origin="/zeta", name="Nussbaum parameters zeta_i")]
-    details = [rrb.GraphView(origin="/graph", name="graph"),
-               rrb.TimeSeriesView(origin="/z", name="PI consensus errors z_i")]
-    if second:
-        details.append(rrb.TimeSeriesView(origin="/s", name="filtered errors s_i"))
-    details += [rrb.TimeSeriesView(origin="/N_zeta", name="N(zeta_i)"),
-                rrb.TimeSeriesView(origin="/u", name="inputs u_i"),
-                rrb.TimeSeriesView(origin="/dropped", name="dropped messages")]
-    return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*figures), rrb.Tabs(*details),
-                                        column_shares=[3, 1]),
-                         collapse_panels=True)
+        details += [_series_view("/z", "z_i"), _series_view("/s", "s_i")]
+    details += [_series_view("/N_zeta", "N(ζ_i)"), _series_view("/u", "u_i"),
+                _series_view("/dropped", "dropped")]
+    return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*figures, grid_columns=2),
+                                        rrb.Tabs(*details), column_shares=[2, 1]),
+                         rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
+
+
+def _style_series(rec: rr.RecordingStream, topo: Topology) -> None:
+    """Each agent's series in its colour, named after it (static, once per entity)."""
+    for k, a in enumerate(topo.agents):
+        colour = _rgb(agent_colour(k))
+        for path in [*signal_paths(topo, a.id), f"dropped/{a.id}"]:
+            suffix = path.rsplit("/", 1)[1] if path.count("/") > 1 else ""
+            name = f"agent {a.id}" + (f"[{suffix}]" if suffix else "")
+            rec.log(path, rr.SeriesLines(colors=[colour], names=[name]), static=True)
 
 
 def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream:
@@ -58,11 +96,24 @@ def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream
     ids = list(topo.graph.ids)
     angles = [2 * math.pi * k / len(ids) for k in range(len(ids))]
     rec.log("graph", rr.GraphNodes(ids, labels=[f"agent {i}" for i in ids],
+                                   colors=[_rgb(agent_colour(k)) for k in range(len(ids))],
                                    positions=[(100 * math.cos(a), 100 * math.sin(a))
                                               for a in angles]), static=True)
     rec.log("graph", rr.GraphEdges([(e.source, e.listener) for e in topo.graph.edges],
                                    graph_type="directed"), static=True)
+    rec.log("run", rr.AnyValues(**run_facts(topo)), static=True)
+    _style_series(rec, topo)
     return rec
+
+
+def run_facts(topo: Topology) -> dict:
+    """What a plot or an export of the recording needs to know about the run (static `/run`)."""
+    from agentd.core.graph import omega
+    s = topo.settings
+    return {"name": topo.name, "order": s.order, "dt": s.dt, "t_end": s.t_end,
+            "coupling": s.coupling, "agents": list(topo.graph.ids),
+            "predicted": topo.predicted_consensus(),
+            "omega": [float(w) for w in omega(topo.graph)]}
 
 
 def batch_series(topo: Topology, batch: TelemetryBatch) -> list[tuple[str, np.ndarray]]:

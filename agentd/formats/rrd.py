@@ -22,6 +22,14 @@ class Recording:
     """entity path (no leading '/') -> (step indices, values), sorted by step."""
     static: dict[str, dict[str, list]] = field(default_factory=dict)
     """entity path -> column name -> values, for static data such as the graph."""
+    times: dict[str, np.ndarray] = field(default_factory=dict)
+    """entity path -> sim_time in seconds (recorded as whole nanoseconds), by step."""
+
+    @property
+    def run(self) -> dict:
+        """The run's facts (name, order, dt, t_end, coupling, agents, predicted, omega)."""
+        return {k: v[0][0] if len(v[0]) == 1 and k not in ("agents", "omega") else v[0]
+                for k, v in self.static.get("run", {}).items()}
 
     def steps(self, path: str) -> np.ndarray:
         return self.series[path][0]
@@ -62,10 +70,14 @@ def read(path: str) -> Recording:
             continue
         steps = np.asarray(batch.column("step").to_numpy(zero_copy_only=False), dtype=np.int64)
         values = batch.column("Scalars:scalars").flatten().to_numpy(zero_copy_only=False)
-        parts.setdefault(entity, []).append((steps, np.asarray(values, dtype=np.float64)))
+        nanos = batch.column("sim_time").cast("int64").to_numpy(zero_copy_only=False)
+        parts.setdefault(entity, []).append((steps, np.asarray(values, dtype=np.float64),
+                                             np.asarray(nanos, dtype=np.int64)))
     for entity, chunks in parts.items():
-        steps = np.concatenate([s for s, _ in chunks])
-        values = np.concatenate([v for _, v in chunks])
+        steps = np.concatenate([c[0] for c in chunks])
+        values = np.concatenate([c[1] for c in chunks])
+        nanos = np.concatenate([c[2] for c in chunks])
         order = np.argsort(steps, kind="stable")
         out.series[entity] = (steps[order], values[order])
+        out.times[entity] = nanos[order] / 1e9
     return out

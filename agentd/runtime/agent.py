@@ -201,6 +201,7 @@ class Agent:
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
+        gap_fetched = -1
         while not node.finished:
             value = outgoing()
             if value is not None:
@@ -210,7 +211,7 @@ class Agent:
                 if self._catching_up:
                     # Resumed from a checkpoint: take the values we need from the senders'
                     # windows in chunks until a chunk comes back short (their frontier).
-                    if self._fetch(j, node.tag, wire.MAX_PER_QUERY) < wire.MAX_PER_QUERY:
+                    if self._fetch(j, node.tag) < wire.MAX_PER_QUERY:
                         self._catching_up = False
                         self.caught_up_wall = time.time()
                     j = missing()
@@ -221,7 +222,7 @@ class Agent:
                 if payload == WAKE:
                     if self._recover_due:
                         self._recover_due = False
-                        self._fetch(j, node.tag, wire.MAX_PER_QUERY)
+                        self._fetch(j, node.tag)
                 elif not discard(payload):
                     try:
                         value = decode(payload, j)
@@ -231,8 +232,9 @@ class Agent:
                         node.deliver(j, value)
                         if node.conflict is not None:
                             raise ConflictingValues(self._conflict_text())
-                        if node.waits_after_gap(j):
-                            self._fetch(j, node.tag, wire.MAX_PER_QUERY)
+                        if node.waits_after_gap(j) and gap_fetched != node.tag:
+                            gap_fetched = node.tag          # once per awaited tag: a flood
+                            self._fetch(j, node.tag)        # of future tags costs one query
                 j = missing()
             advance()
             if node.batches_ready:
@@ -240,7 +242,7 @@ class Agent:
             if every and node.tag % every == 0 and not node.finished:
                 self._checkpoints.put((node.step, node.snapshot()))
 
-    def _fetch(self, j: str, tag: int, count: int = STAGES) -> int:
+    def _fetch(self, j: str, tag: int, count: int = wire.MAX_PER_QUERY) -> int:
         """Ask in-neighbour j's served window for `count` values from `tag` on (lockstep
         thread); returns how many were new."""
         got = 0

@@ -14,6 +14,7 @@ import os
 import socket
 import stat
 import sys
+from collections.abc import Callable
 from pathlib import Path
 
 from agentd.core.spec import RunSettings, Topology
@@ -39,25 +40,26 @@ MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 
 
-def seconds(text: str) -> float:
-    """argparse type of a timeout: a finite number of seconds in (0, MAX_TIMEOUT_S]."""
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not (math.isfinite(value) and 0 < value <= MAX_TIMEOUT_S):
-        raise argparse.ArgumentTypeError(f"must be > 0 and <= {MAX_TIMEOUT_S:g} s, got {text}")
-    return value
+def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
+               unit: str = "") -> Callable[[str], float]:
+    """An argparse type: a finite number in the interval, with a message saying which."""
+    interval = f"{'(' if low_open else '['}{low:g}, {high:g}{')' if high_open else ']'}{unit}"
+
+    def parse(text: str) -> float:
+        try:
+            value = float(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
+        inside = (math.isfinite(value) and (value > low if low_open else value >= low)
+                  and (value < high if high_open else value <= high))
+        if not inside:
+            raise argparse.ArgumentTypeError(f"must be in {interval}, got {text}")
+        return value
+    return parse
 
 
-def fraction(text: str) -> float:
-    try:
-        value = float(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"not a number: {text!r}") from None
-    if not 0.0 <= value < 1.0:
-        raise argparse.ArgumentTypeError(f"must be in [0, 1), got {text}")
-    return value
+seconds = _number_in(0.0, MAX_TIMEOUT_S, low_open=True, high_open=False, unit=" s")
+fraction = _number_in(0.0, 1.0, low_open=False, high_open=True)
 
 
 def count(text: str) -> int:
@@ -167,6 +169,19 @@ def _parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("check", help="validate a topology and print its graph facts")
     common(sp, net=False)
+
+    sp = sub.add_parser("plot", help="the paper's figures from recordings (needs .[plot])")
+    sp.add_argument("recordings", nargs="+", metavar="RRD",
+                    help="one recording, or several to overlay (e.g. exact vs hold)")
+    sp.add_argument("-o", "--out-dir", default="figures", metavar="DIR",
+                    help="where to write the figures (default: figures)")
+    sp.add_argument("--format", choices=["png", "svg", "pdf"], default="png")
+
+    sp = sub.add_parser("export", help="a recording as a table: one row per (agent, step)")
+    sp.add_argument("recording", metavar="RRD")
+    sp.add_argument("--format", choices=["csv", "parquet"], required=True)
+    sp.add_argument("-o", "--output", required=True, metavar="PATH")
+    force(sp)
 
     sp = sub.add_parser("agent", help="(internal) one agent process")
     common(sp)
@@ -427,8 +442,43 @@ def cmd_observer(args: argparse.Namespace) -> int:
     return observer.main(topo, opts, _network(args))
 
 
+def _recording(path: str, flag: str = "RRD") -> None:
+    from agentd.formats import rrd
+    if not rrd.sources(path):
+        raise InputError(f"{path}: {flag}: no such recording (nor its segments)")
+
+
+def cmd_plot(args: argparse.Namespace) -> int:
+    from agentd.formats import figures
+    for path in args.recordings:
+        _recording(path)
+    try:
+        written = figures.plot(args.recordings, args.out_dir, args.format)
+    except figures.PlotUnavailable as exc:
+        raise InputError(str(exc)) from None
+    except ValueError as exc:
+        raise InputError(str(exc)) from None
+    for path in written:
+        print(path)
+    return 0
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from agentd.formats import export, rrd
+    _recording(args.recording)
+    args.topology = args.recording                 # the input that must not be overwritten
+    _output_path(args.output, "-o", args)
+    try:
+        rows = export.write(rrd.read(args.recording), args.output, args.format)
+    except export.ExportError as exc:
+        raise InputError(f"{args.recording}: {exc}") from None
+    print(f"wrote {rows} rows to {args.output}")
+    return 0
+
+
 COMMANDS = {"launch": cmd_launch, "simulate": cmd_simulate, "check": cmd_check,
-            "agent": cmd_agent, "observer": cmd_observer}
+            "plot": cmd_plot, "export": cmd_export, "agent": cmd_agent,
+            "observer": cmd_observer}
 
 
 def main(argv: list[str] | None = None) -> int:
