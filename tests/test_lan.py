@@ -133,7 +133,8 @@ def assert_matches_reference(result: dict, topo, local_full: dict) -> None:
     reference = simulate(topo)
     for a in topo.agents:
         want = reference.final_state[a.id]
-        x, v = result["finals"][a.id]
+        got = result["final_state"][a.id]
+        x, v = got["x"], got["v"]
         assert x == want[0], a.id
         if topo.settings.order == 2:
             assert v == want[1], a.id
@@ -160,7 +161,7 @@ def test_two_hosts_explicit_endpoints_bit_identical_and_recorded(lan, tmp_path):
     a = json.loads((tmp_path / "a.json").read_text())
     b = json.loads((tmp_path / "b.json").read_text())
     assert a["summary"] is None and set(a["agents"]) == {"1", "2"}
-    assert b["summary"] is not None and set(b["finals"]) == {"1", "2", "3", "4"}
+    assert b["summary"] is not None and set(b["final_state"]) == {"1", "2", "3", "4"}
     assert "consensus NOT reached" in text(tmp_path / "b.out")
     assert_matches_reference(b, topo, {i: r["state"] for i, r in
                                        {**a["agents"], **b["agents"]}.items()})

@@ -127,7 +127,7 @@ def test_snapshot_restore_round_trips_bit_for_bit_mid_run():
     restored = {a.id: build_node(topo, a.id) for a in topo.agents}
     for i, node in restored.items():
         node.restore(snaps[i])
-        assert node.snapshot() == snaps[i]
+        assert json.loads(json.dumps(node.snapshot())) == snaps[i]
     MemoryNetwork(restored).run()
     for i, node in restored.items():
         assert node.state == full.final_state[i]

@@ -46,7 +46,7 @@ class Conflict(NamedTuple):
 class AgentNode:
     def __init__(self, spec: AgentSpec, in_neighbours: Sequence[tuple[str, float]],
                  settings: RunSettings, *, max_lead_steps: int = 64,
-                 window_steps: int = 64) -> None:
+                 window_steps: int = 64, snapshot_steps: int | None = None) -> None:
         self.id = spec.id
         self.settings = settings
         self.neighbours = tuple(j for j, _ in in_neighbours)
@@ -56,6 +56,10 @@ class AgentNode:
         self.final = final_tag(settings.n_steps)
         self.max_lead = max_lead_steps * STAGES
         self.window_size = window_steps * STAGES + 1
+        # A snapshot keeps the served and used values of the newest snapshot_steps steps:
+        # all a live neighbour can still ask for or replay (it is at most N steps away).
+        self.snapshot_span = (window_steps if snapshot_steps is None
+                              else snapshot_steps) * STAGES
         self._mask = EXCHANGES[settings.coupling]
         self.tag = 0                       # the point to evaluate next
         self.dropped = 0
@@ -64,8 +68,9 @@ class AgentNode:
         self._inbox: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
                                                                   self.neighbours}
         self._held: tuple[list[float], list[float]] = ([], [])
-        self._used: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
-                                                                 self.neighbours}
+        # The values used, per neighbour, as a ring indexed by tag (to recognise replays).
+        self._used: dict[str, list[tuple[int, float, float] | None]] = {
+            j: [None] * self.window_size for j in self.neighbours}
         self.conflict: Conflict | None = None
         self._window: list[StageValue | None] = [None] * self.window_size
         self._batch_first = 0              # sample index where the current batch starts
@@ -76,13 +81,11 @@ class AgentNode:
     def finished(self) -> bool:
         return self.tag > self.final
 
-    def _exchanges(self, tag: int) -> bool:
-        return tag == self.final or self._mask[tag % STAGES]
-
     def outgoing(self) -> StageValue | None:
         """The own stage value of the current point, once, if the point exchanges."""
         tag = self.tag
-        if tag <= self._sent or tag > self.final or not self._exchanges(tag):
+        if tag <= self._sent or tag > self.final or (tag != self.final
+                                                     and not self._mask[tag % STAGES]):
             return None
         self._sent = tag
         try:
@@ -99,11 +102,11 @@ class AgentNode:
         slot = self._inbox.get(sender)
         if slot is None:
             return self._drop("unknown sender")
-        tag = tag_of(value.step, value.stage)
+        tag = value.step * STAGES + value.stage
         pair = (value.x, value.v)
         if tag < self.tag:
-            used = self._used[sender].get(tag)
-            if used is not None and used != pair:
+            used = self._used[sender][tag % self.window_size]
+            if used is not None and used[0] == tag and used[1:] != pair:
                 return self._conflict(sender, value)
             return self._drop("stale tag")
         if tag > self.tag + self.max_lead:
@@ -139,7 +142,7 @@ class AgentNode:
     def missing(self) -> str | None:
         """The first in-neighbour whose value the current point still needs, if any."""
         tag = self.tag
-        if tag > self.final or not self._exchanges(tag):
+        if tag > self.final or (tag != self.final and not self._mask[tag % STAGES]):
             return None
         for j in self.neighbours:
             if tag not in self._inbox[j]:
@@ -149,16 +152,15 @@ class AgentNode:
     def advance(self) -> None:
         """Evaluate the current point (every needed value is in) and move to the next."""
         tag = self.tag
-        if self._exchanges(tag):
+        if tag == self.final or self._mask[tag % STAGES]:
             if self._sent < tag:
                 raise RuntimeError("advance() before the own stage value was handed out")
             xs, vs = [], []
-            old = tag - self.window_size
+            slot = tag % self.window_size
+            inbox, used = self._inbox, self._used
             for j in self.neighbours:
-                x, v = self._inbox[j].pop(tag)
-                used = self._used[j]
-                used[tag] = (x, v)
-                used.pop(old, None)
+                x, v = inbox[j].pop(tag)
+                used[j][slot] = (tag, x, v)
                 xs.append(x)
                 vs.append(v)
             self._held = (xs, vs)
@@ -223,14 +225,22 @@ class AgentNode:
             "inbox": {j: [[t, x, v] for t, (x, v) in sorted(slot.items())]
                       for j, slot in self._inbox.items()},
             "held": [list(self._held[0]), list(self._held[1])],
-            "used": {j: [[t, x, v] for t, (x, v) in sorted(u.items())]
-                     for j, u in self._used.items()},
-            "window": [list(w) for w in self._window if w is not None],
+            "used": {j: self._recent(ring) for j, ring in self._used.items()},
+            "window": self._recent(self._window),
             "log": {k: list(c) for k, c in log.columns.items()},
             "log_theta_hat": list(log.theta_hat),
             "batch_first": self._batch_first,
             "dropped": self.dropped, "drop_reasons": dict(self.drop_reasons),
         }
+
+    def _recent(self, ring: list) -> list:
+        """The entries of a tag-indexed ring within the snapshot span, oldest first."""
+        size, out = self.window_size, []
+        for tag in range(max(0, self.tag - self.snapshot_span), self.tag + 1):
+            e = ring[tag % size]
+            if e is not None and (e[0] if len(e) == 3 else e[0] * STAGES + e[1]) == tag:
+                out.append(e)
+        return out
 
     def restore(self, snap: dict) -> None:
         if snap.get("version") != SNAPSHOT_VERSION or snap.get("id") != self.id:
@@ -241,10 +251,14 @@ class AgentNode:
         self._inbox = {j: {t: (x, v) for t, x, v in snap["inbox"][j]} for j in
                        self.neighbours}
         self._held = (list(snap["held"][0]), list(snap["held"][1]))
-        self._used = {j: {t: (x, v) for t, x, v in snap["used"][j]} for j in self.neighbours}
-        self._window = [None] * self.window_size
+        size = self.window_size
+        self._used = {j: [None] * size for j in self.neighbours}
+        for j in self.neighbours:
+            for tag, x, v in snap["used"][j]:
+                self._used[j][tag % size] = (tag, x, v)
+        self._window = [None] * size
         for step, stage, x, v in snap["window"]:
-            self._window[tag_of(step, stage) % self.window_size] = StageValue(step, stage, x, v)
+            self._window[(step * STAGES + stage) % size] = StageValue(step, stage, x, v)
         for k, col in self.log.columns.items():
             del col[:]
             col.extend(snap["log"][k])
@@ -261,6 +275,7 @@ def build_node(topo: Topology, agent_id: str) -> AgentNode:
     is never more than N steps ahead (strongly connected lockstep), and an agent restarted
     from a checkpoint is at most checkpoint_every steps behind, so the lead bound and the
     served window are max(64, N + 1) + checkpoint_every steps."""
-    steps = max(64, len(topo.agents) + 1) + topo.settings.checkpoint_every
+    lead = max(64, len(topo.agents) + 1)
+    steps = lead + topo.settings.checkpoint_every
     return AgentNode(topo.agent(agent_id), topo.graph.in_neighbours(agent_id), topo.settings,
-                     max_lead_steps=steps, window_steps=steps)
+                     max_lead_steps=steps, window_steps=steps, snapshot_steps=lead)

@@ -10,6 +10,7 @@ Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 import rerun as rr
@@ -158,4 +159,6 @@ def record_trajectory(path: str, traj) -> int:
         written += log_batch(rec, topo, batch)
     rec.flush()
     rec.disconnect()
+    from agentd.formats.rrd import compact
+    compact([Path(path)], path)            # compacted like an observer's recording
     return written

@@ -8,6 +8,9 @@ whichever is there.
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -42,6 +45,26 @@ def segments(path: str) -> list[Path]:
     """The unmerged segments of a recording, in order."""
     found = Path(path).parent.glob(Path(path).name + ".part*")
     return sorted((p for p in found if p.suffix[5:].isdigit()), key=lambda p: int(p.suffix[5:]))
+
+
+def compact(parts: list[Path], target: str, timeout: float = 120.0) -> str | None:
+    """Merge and compact recording files into `target` with the Rerun CLI (`rerun rrd
+    optimize`), atomically; returns None on success, else why it failed (inputs kept)."""
+    native = Path(sys.executable).with_name("rerun")      # the CLI rerun-sdk installs
+    cli = [str(native)] if native.exists() else [sys.executable, "-m", "rerun"]
+    tmp = f"{target}.merging"
+    cmd = [*cli, "rrd", "optimize", "--continue-on-error", *map(str, parts), "-o", tmp]
+    try:
+        done = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except (OSError, subprocess.TimeoutExpired) as exc:
+        return str(exc)
+    if done.returncode != 0 or not os.path.exists(tmp):
+        return done.stderr.strip()[-300:] or f"exit {done.returncode}"
+    os.replace(tmp, target)
+    for part in parts:
+        if str(part) != target:
+            part.unlink(missing_ok=True)
+    return None
 
 
 def sources(path: str) -> list[Path]:

@@ -44,6 +44,7 @@ WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep th
 RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window
 FETCH_TIMEOUT_S = 1.0
 WATCH_TICK_S = 0.02          # control-plane tick: queries, nudges, progress, stalls
+IDLE_TICK_S = 0.1            # the same while the lockstep runs and nobody asks
 
 
 class NeighbourLost(RuntimeError):
@@ -94,7 +95,7 @@ class Agent:
         self.caught_up_wall: float | None = None   # when a resumed agent was back in step
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
-    def _open(self, stack: contextlib.ExitStack, loop: asyncio.AbstractEventLoop) -> None:
+    def _open(self, stack: contextlib.ExitStack) -> None:
         run, me = self.opts.run_id, self.id
         self.session = open_session(self.net)
         stack.callback(self.session.close)
@@ -130,7 +131,7 @@ class Agent:
                 self._abort(NeighbourLost(f"in-neighbour {in_alive[key]!r} left the run"))
 
         self._running = False
-        self.presence = Presence(self.session, loop, keys, on_change)
+        self.presence = Presence(self.session, keys, on_change)
         tokens = [self.session.liveliness().declare_token(wire.alive_key(run, me))]
         self._tokens = tokens
         stack.callback(lambda: [e.undeclare() for e in reversed(declared + tokens)])
@@ -150,14 +151,15 @@ class Agent:
         self.session.put(wire.stage_key(self.opts.run_id, j), WAKE,
                          allowed_destination=zenoh.Locality.SESSION_LOCAL)
 
-    def _serve(self) -> None:
-        serve_queries(self.window_q, self._window_replies)
-        serve_queries(self.history_q, self.history.replies)
+    def _serve(self) -> int:
+        answered = serve_queries(self.window_q, self._window_replies)
+        answered += serve_queries(self.history_q, self.history.replies)
         now = time.monotonic()
         if now >= self._next_beat:               # the launcher's sign of life, every phase
             self._next_beat = now + self.opts.progress_interval
             emit("progress", id=self.id, step=self.node.step,
                  steps=self.topo.settings.n_steps)
+        return answered
 
     def _window_replies(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
         first, count = wire.window_request(query.parameters)
@@ -199,7 +201,7 @@ class Agent:
         node, me, rings = self.node, self.id, self._rings
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
-        discard = self._discard
+        discard = self._discard if self.opts.drop_fraction > 0 else None
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
         gap_fetched = -1
         while not node.finished:
@@ -223,7 +225,7 @@ class Agent:
                     if self._recover_due:
                         self._recover_due = False
                         self._fetch(j, node.tag)
-                elif not discard(payload):
+                elif discard is None or not discard(payload):
                     try:
                         value = decode(payload, j)
                     except wire.WireError as exc:
@@ -232,7 +234,8 @@ class Agent:
                         node.deliver(j, value)
                         if node.conflict is not None:
                             raise ConflictingValues(self._conflict_text())
-                        if node.waits_after_gap(j) and gap_fetched != node.tag:
+                        if (value.step * STAGES + value.stage > node.tag
+                                and gap_fetched != node.tag and node.waits_after_gap(j)):
                             gap_fetched = node.tag          # once per awaited tag: a flood
                             self._fetch(j, node.tag)        # of future tags costs one query
                 j = missing()
@@ -294,11 +297,15 @@ class Agent:
         loop = asyncio.get_running_loop()
         node, opts = self.node, self.opts
         last_tag, since, nudged = -1, loop.time(), loop.time()
+        busy = True
         while True:
-            await asyncio.sleep(WATCH_TICK_S)
-            self._serve()
+            # Tick fast while queries come in or the lockstep waits, slowly while it runs.
+            await asyncio.sleep(WATCH_TICK_S if busy else IDLE_TICK_S)
+            answered = self._serve()
+            self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
             tag = node.tag
+            busy = bool(answered) or tag == last_tag
             if tag != last_tag:
                 last_tag, since, nudged = tag, now, now
             elif now - since > opts.stall_timeout:
@@ -347,13 +354,12 @@ class Agent:
         return await p.wait_until(released, self.opts.end_timeout, poll=self._serve)
 
     async def run(self) -> int:
-        loop = asyncio.get_running_loop()
         t0, cpu0 = time.perf_counter(), time.process_time()
         with contextlib.ExitStack() as stack:
             stack.callback(self.history.close)
             if self.opts.resume:
                 self._resume()
-            self._open(stack, loop)
+            self._open(stack)
             try:
                 await self._start_barrier()
                 t_start, cpu_start = time.perf_counter(), time.process_time()

@@ -18,6 +18,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 from agentd.core.spec import RunSettings, Topology
+from agentd.formats import results
 from agentd.formats.topology import (
     DEFAULT_LIMITS,
     ID_PATTERN,
@@ -138,8 +139,17 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--force", action="store_true",
                         help="replace existing output files (--record, --json)")
 
+    def accuracy_flags(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--error-estimate", action="store_true",
+                        help="also solve at dt/2 (centralised) and print the estimated "
+                             "global error of the trajectory and the dt for --accuracy")
+        sp.add_argument("--accuracy", type=_number_in(0.0, 1e9, low_open=True,
+                                                      high_open=False),
+                        default=1e-6, help="target for --error-estimate (default 1e-6)")
+
     sp = sub.add_parser("launch", help="run every agent as its own process (+ observer)")
     common(sp)
+    accuracy_flags(sp)
     sp.add_argument("--record", metavar="RRD", help="record the run to this .rrd file")
     sp.add_argument("--json", metavar="FILE", help="write the summary and results as JSON")
     sp.add_argument("--run-id", help="run id in key expressions (default: generated)")
@@ -162,6 +172,7 @@ def _parser() -> argparse.ArgumentParser:
     common(sp, net=False)
     sp.add_argument("--record", metavar="RRD", help="record the trajectory to this .rrd file")
     sp.add_argument("--json", metavar="FILE", help="write the summary and final states as JSON")
+    accuracy_flags(sp)
     sp.add_argument("--solver", choices=["reference", "vectorised"], default="reference",
                     help="reference: per-agent stage machines, bit-identical to a distributed "
                          "run (default); vectorised: numpy over all agents, for large N")
@@ -169,6 +180,8 @@ def _parser() -> argparse.ArgumentParser:
 
     sp = sub.add_parser("check", help="validate a topology and print its graph facts")
     common(sp, net=False)
+    sp.add_argument("--json", metavar="FILE", help="write the facts as JSON (README)")
+    force(sp)
 
     sp = sub.add_parser("plot", help="the paper's figures from recordings (needs .[plot])")
     sp.add_argument("recordings", nargs="+", metavar="RRD",
@@ -353,7 +366,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
                                   child_args=_child_args(args), agents=agents,
                                   expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
-                                  quiet=args.quiet, resume=args.resume)
+                                  quiet=args.quiet, resume=args.resume,
+                                  error_estimate=(lambda: _error_estimate(args, topo))
+                                  if args.error_estimate else None)
     return launcher.main(topo, opts, net)
 
 
@@ -374,7 +389,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
             traj = reference.simulate(topo)
     except NonFiniteState as exc:
         print(f"agent {exc.agent}: {exc}", file=sys.stderr)
-        _write_json(args.json, {"status": "failed", "reasons": [f"agent {exc.agent}: {exc}"]})
+        _write_json(args.json, results.document("simulate", topo, "failed",
+                                                reasons=[f"agent {exc.agent}: {exc}"]))
         return EXIT_RUN_FAILED
     finals = {i: (y[0], y[1] if topo.settings.order == 2 else 0.0)
               for i, y in traj.final_state.items()}
@@ -384,9 +400,31 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         from agentd.formats.recording import record_trajectory
         scalars = record_trajectory(args.record, traj)
         print(f"recorded {scalars} scalars to {args.record}")
-    _write_json(args.json, {"status": "reached" if summary["reached"] else "not-reached",
-                            "summary": summary, "final_state": traj.final_state})
+    estimate = _error_estimate(args, topo, traj if args.solver == "reference" else None)
+    _write_json(args.json, results.document(
+        "simulate", topo, "reached" if summary["reached"] else "not-reached",
+        summary=summary, error_estimate=estimate,
+        final_state={i: results.final(*finals[i], y) for i, y in traj.final_state.items()}))
     return 0 if summary["reached"] else 1
+
+
+def _error_estimate(args: argparse.Namespace, topo: Topology, traj=None) -> dict | None:
+    """Richardson's estimate of the trajectory's global error (one more solve at dt/2)."""
+    if not args.error_estimate:
+        return None
+    from agentd.core import accuracy
+    e = accuracy.estimate(topo, traj)
+    wanted = args.accuracy
+    dt = e.dt_for(wanted, topo.settings.t_end)
+    print(f"estimated global error of the trajectory (RK4 at dt = {e.dt:g} s, Richardson "
+          f"with dt/2): max|x_i error| = {e.x:.3e} (agent {e.x_where[0]}, t = "
+          f"{e.x_where[1]:g} s)" + (f", max|v_i error| = {e.v:.3e} (agent {e.v_where[0]}, "
+                                    f"t = {e.v_where[1]:g} s)" if topo.settings.order == 2
+                                    else ""))
+    print(f"dt for an accuracy of {wanted:g}: {dt:.6g} s"
+          + (" (the current dt meets it)" if dt == e.dt else ""))
+    return {"dt": e.dt, "x": e.x, "x_at": list(e.x_where), "v": e.v, "v_at": list(e.v_where),
+            "accuracy": wanted, "dt_for_accuracy": dt}
 
 
 def _write_json(path: str | None, data: dict) -> None:
@@ -416,6 +454,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"omega: {len(weights)} entries in [{float(min(weights))!r}, "
               f"{float(max(weights))!r}]")
     print(f"omega^T xbar (predicted consensus point) = {topo.predicted_consensus():.15f}")
+    _write_json(args.json, results.document("check", topo, "ok"))
     return 0
 
 

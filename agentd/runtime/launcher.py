@@ -22,10 +22,12 @@ import signal
 import socket
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 from agentd.core.spec import Topology
 from agentd.core.summary import format_table, summarize
+from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
@@ -65,6 +67,7 @@ class LaunchOptions:
     json_path: str | None = None
     quiet: bool = False
     resume: bool = False                   # this host's processes continue from checkpoints
+    error_estimate: Callable[[], dict | None] | None = None   # a centralised side run
 
 
 @dataclass
@@ -379,14 +382,19 @@ class Launcher:
             print(f"recorded {observer['scalars']} scalars to {observer['path']}")
         reached = summary is None or summary["reached"]
         status = "reached" if summary and reached else "not-reached" if summary else "completed"
-        self._write_json({"status": status, "reasons": [], **base, "summary": summary,
+        estimate = self.opts.error_estimate() if self.opts.error_estimate else None
+        final_state = {i: results_doc.final(*finals[i], results[i]["state"] if i in results
+                                            else None) for i in finals}
+        self._write_json({"status": status, **base, "summary": summary,
+                          "final_state": final_state, "error_estimate": estimate,
                           "launcher_cpu_s": time.process_time(),
-                          "startup_s": self._startup_s(), "finals": finals})
+                          "startup_s": self._startup_s()})
         return EXIT_REACHED if reached else EXIT_NOT_REACHED
 
     def _write_json(self, data: dict) -> None:
         if not self.opts.json_path:
             return
+        data = results_doc.document("launch", self.topo, data.pop("status"), **data)
         try:
             with open(self.opts.json_path, "w") as fh:
                 json.dump(data, fh, indent=1)

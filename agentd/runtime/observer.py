@@ -12,12 +12,8 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
-import os
-import subprocess
-import sys
 import time
 from dataclasses import dataclass, field
-from pathlib import Path
 
 import zenoh
 
@@ -25,13 +21,14 @@ from agentd.core.samples import batch_count, batch_index
 from agentd.core.spec import Topology
 from agentd.formats import recording, rrd, wire
 from agentd.runtime.lifecycle import emit, run_process, say
-from agentd.runtime.presence import Presence, post
+from agentd.runtime.presence import Presence
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_OK, EXIT_INCOMPLETE = 0, 6
 RING_CAPACITY = 4096          # telemetry batches held between two polls
 ASK_AGAIN_S = 1.0             # how often missing batches are asked for
 MERGE_TIMEOUT_S = 120.0
+HISTORY_TIMEOUT_S = 5.0
 GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's lease is ~10 s)
 
 
@@ -65,6 +62,7 @@ class Observer:
         self.tokens: list = []
         self.asked = 0
         self.closing = False
+        self._replies: list = []              # (deadline, reply channel) of history queries
 
     def _on_batch(self, payload: bytes) -> None:
         if self.closing:             # a reply posted before the session closed
@@ -116,15 +114,31 @@ class Observer:
                 continue
             self.asked += 1
             key = wire.history_key(self.opts.run_id, agent_id)
-            self.session.get(
+            self._replies.append((time.monotonic() + HISTORY_TIMEOUT_S + 1.0, self.session.get(
                 f"{key}/**?{wire.history_parameters(missing)}",
-                lambda reply: reply.ok is not None and post(
-                    self.loop, self._on_batch, reply.ok.payload.to_bytes()),
-                consolidation=zenoh.ConsolidationMode.NONE, timeout=5.0)
+                # FIFO: a ring drops what it holds when the query ends. Honest replies
+                # are at most MAX_PER_QUERY and are drained every 10 ms.
+                zenoh.handlers.FifoChannel(4 * wire.MAX_PER_QUERY),
+                consolidation=zenoh.ConsolidationMode.NONE, timeout=HISTORY_TIMEOUT_S)))
+
+    def _take_replies(self) -> None:
+        """Replies to our history queries, polled (no Python code on Zenoh's threads)."""
+        now, keep = time.monotonic(), []
+        for until, replies in self._replies:
+            try:
+                while (reply := replies.try_recv()) is not None:
+                    if reply.ok is not None:
+                        self._on_batch(reply.ok.payload.to_bytes())
+            except zenoh.ZError:             # the query is over and its channel gone
+                continue
+            if now < until:
+                keep.append((until, replies))
+        self._replies = keep
 
     def _drain(self) -> None:
         while (sample := self.telemetry.try_recv()) is not None:
             self._on_batch(sample.payload.to_bytes())
+        self._take_replies()
 
     async def _tick(self) -> None:
         """Record what arrived, flush, ask again for what is missing."""
@@ -163,7 +177,6 @@ class Observer:
                                   self.opts.end_timeout)
 
     async def run(self) -> int:
-        self.loop = asyncio.get_running_loop()
         run = self.opts.run_id
         t0 = time.perf_counter()
         self.rec = recording.open_recording(self._open_segment(), self.topo, run)
@@ -176,7 +189,7 @@ class Observer:
                 stack.callback(self.telemetry.undeclare)
                 keys = [wire.alive_key(run, a) for a in self.agents]
                 keys += [wire.done_key(run, a) for a in self.agents]
-                presence = Presence(self.session, self.loop, keys, self._on_change)
+                presence = Presence(self.session, keys, self._on_change)
                 stack.callback(presence.close)
                 stack.callback(lambda: [t.undeclare() for t in self.tokens])
                 self.tokens.append(self.session.liveliness().declare_token(
@@ -232,26 +245,11 @@ class Observer:
         return f"{path}.part{len(earlier)}" if earlier else f"{path}.part0"
 
     def _merge_segments(self) -> None:
-        """Merge and compact the segments into the recording's own path (`rerun rrd
-        optimize`); on failure the segments stay, and agentd.formats.rrd.read reads them."""
-        parts = rrd.segments(self.opts.path)
-        target = self.opts.path
-        tmp = f"{target}.merging"
-        native = Path(sys.executable).with_name("rerun")      # the CLI rerun-sdk installs
-        cli = [str(native)] if native.exists() else [sys.executable, "-m", "rerun"]
-        cmd = [*cli, "rrd", "optimize", "--continue-on-error", *map(str, parts), "-o", tmp]
-        try:
-            done = subprocess.run(cmd, capture_output=True, text=True, timeout=MERGE_TIMEOUT_S)
-        except (OSError, subprocess.TimeoutExpired) as exc:
-            say(f"observer: could not merge the recording's segments ({exc}); they stay")
-            return
-        if done.returncode != 0 or not os.path.exists(tmp):
-            say(f"observer: could not merge the recording's segments: "
-                f"{done.stderr.strip()[-300:]}; they stay")
-            return
-        os.replace(tmp, target)
-        for part in parts:
-            part.unlink(missing_ok=True)
+        """Merge and compact the segments into the recording's own path; on failure the
+        segments stay, and agentd.formats.rrd.read reads them."""
+        why = rrd.compact(rrd.segments(self.opts.path), self.opts.path, MERGE_TIMEOUT_S)
+        if why is not None:
+            say(f"observer: could not merge the recording's segments ({why}); they stay")
 
     def _missing(self) -> dict[str, int]:
         return {a: self.expected - len(r.batches) for a, r in self.agents.items()

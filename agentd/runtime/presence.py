@@ -1,9 +1,11 @@
-"""Which liveliness tokens of a run are present, fed from Zenoh threads into asyncio.
+"""Which liveliness tokens of a run are present, polled by the asyncio control plane.
 
 Tokens (see agentd/formats/wire.py): an agent's `alive` token, its `done` token, the
 observer's `alive` token and its per-agent `recorded` tokens. Each watched key gets its own
 liveliness subscriber (no wildcard over agents), with history so tokens declared earlier are
-reported.
+reported, on a small ring channel: Zenoh never runs Python code for us (no callback can hold
+up a Zenoh thread or the session's close) and never waits for us; the newest sample of a key
+is its state.
 """
 
 from __future__ import annotations
@@ -14,36 +16,33 @@ from collections.abc import Callable, Iterable
 
 import zenoh
 
-
-def post(loop: asyncio.AbstractEventLoop, fn: Callable, *args: object) -> None:
-    """Hand work from a Zenoh callback thread to the asyncio loop; never blocks."""
-    try:
-        loop.call_soon_threadsafe(fn, *args)
-    except RuntimeError:  # loop already closed during shutdown
-        pass
+RING = 16                     # liveliness samples kept per key between two polls
+POLL_S = 0.01
 
 
 class Presence:
-    def __init__(self, session: zenoh.Session, loop: asyncio.AbstractEventLoop,
-                 keys: Iterable[str], on_change: Callable[[str, bool], None] | None = None,
-                 ) -> None:
+    def __init__(self, session: zenoh.Session, keys: Iterable[str],
+                 on_change: Callable[[str, bool], None] | None = None) -> None:
         self.present: set[str] = set()
         self.seen: set[str] = set()          # keys that were present at some point
         self._gone_since: dict[str, float] = {}   # key -> monotonic time it went away
         self._on_change = on_change
-        self._changed = asyncio.Event()
-        self._closed = False
         self._subscribers = [
-            session.liveliness().declare_subscriber(
-                key, lambda sample: post(loop, self._update, str(sample.key_expr),
-                                         sample.kind == zenoh.SampleKind.PUT),
-                history=True)
+            session.liveliness().declare_subscriber(key, zenoh.handlers.RingChannel(RING),
+                                                    history=True)
             for key in dict.fromkeys(keys)
         ]
 
+    def poll(self) -> bool:
+        """Take in every liveliness change since the last poll; True if there was any."""
+        changed = False
+        for sub in self._subscribers:
+            while (sample := sub.try_recv()) is not None:
+                self._update(str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT)
+                changed = True
+        return changed
+
     def _update(self, key: str, alive: bool) -> None:
-        if self._closed:             # posted before close(), run after: nothing to do
-            return
         if alive:
             self.present.add(key)
             self.seen.add(key)
@@ -51,7 +50,6 @@ class Presence:
         else:
             self.present.discard(key)
             self._gone_since[key] = time.monotonic()
-        self._changed.set()
         if self._on_change:
             self._on_change(key, alive)
 
@@ -61,27 +59,22 @@ class Presence:
         return 0.0 if since is None or key in self.present else time.monotonic() - since
 
     async def wait_until(self, condition: Callable[[], bool], timeout: float,
-                         poll: Callable[[], None] | None = None) -> bool:
-        """Wait until condition() holds (re-checked on every change); False on timeout.
-        `poll`, if given, runs every 20 ms meanwhile (used to serve queries)."""
+                         poll: Callable[[], object] | None = None) -> bool:
+        """Wait until condition() holds (checked after every poll, every 10 ms); False on
+        timeout. `poll`, if given, runs as often (used to serve queries)."""
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout
-        while not condition():
-            remaining = deadline - loop.time()
-            if remaining <= 0:
+        while True:
+            self.poll()
+            if condition():
+                return True
+            if loop.time() >= deadline:
                 return False
-            self._changed.clear()
-            try:
-                await asyncio.wait_for(self._changed.wait(),
-                                       min(remaining, 0.02 if poll else remaining))
-            except TimeoutError:
-                pass
+            await asyncio.sleep(POLL_S)
             if poll:
                 poll()
-        return True
 
     def close(self) -> None:
-        self._closed = True
         for sub in self._subscribers:
             sub.undeclare()
         self._subscribers.clear()

@@ -21,12 +21,13 @@ _HEAD = struct.Struct("<II")   # spill record: batch index, payload length
 
 
 def serve_queries(queryable: zenoh.Queryable,
-                  replies: Callable[[zenoh.Query], list[tuple[str, bytes]]]) -> None:
-    """Answer the queries waiting in a ring-channel queryable, at most QUERIES_PER_TICK."""
-    for _ in range(QUERIES_PER_TICK):
+                  replies: Callable[[zenoh.Query], list[tuple[str, bytes]]]) -> int:
+    """Answer the queries waiting in a ring-channel queryable, at most QUERIES_PER_TICK;
+    returns how many were answered."""
+    for answered in range(QUERIES_PER_TICK):
         query = queryable.try_recv()
         if query is None:
-            return
+            return answered
         try:
             for key, payload in replies(query):
                 query.reply(key, payload)
@@ -34,6 +35,7 @@ def serve_queries(queryable: zenoh.Queryable,
             pass                       # the querier went away, or a reply key is not its
         finally:
             query.drop()
+    return QUERIES_PER_TICK
 
 
 class BatchHistory:

@@ -1,0 +1,36 @@
+"""The one JSON document that `launch`, `simulate` and `check` write with `--json`
+(README, "JSON results"). Floats are written at full precision (repr round-trips)."""
+
+from __future__ import annotations
+
+from agentd.core.graph import omega
+from agentd.core.spec import Topology
+
+SCHEMA = "agentd-result/1"
+STATUSES = ("ok", "reached", "not-reached", "completed", "failed", "interrupted")
+
+
+def final(x: float, v: float, state: list[float] | None) -> dict:
+    """One agent's final state: x, v (0 for first-order agents) and, where this host
+    computed it, the whole augmented state [x, (v), w, theta_hat.., zeta]."""
+    return {"x": x, "v": v, "state": state}
+
+
+def document(command: str, topo: Topology, status: str, *, reasons: list[str] | None = None,
+             summary: dict | None = None, final_state: dict[str, dict] | None = None,
+             agents: dict[str, dict] | None = None, **extra: object) -> dict:
+    if status not in STATUSES:
+        raise ValueError(status)
+    s = topo.settings
+    return {
+        "schema": SCHEMA, "command": command, "status": status, "reasons": reasons or [],
+        "run": {"name": topo.name, "topology": topo.path, "order": s.order, "dt": s.dt,
+                "t_end": s.t_end, "steps": s.n_steps, "coupling": s.coupling,
+                "agents": list(topo.graph.ids)},
+        "omega": [float(w) for w in omega(topo.graph)],
+        "predicted": topo.predicted_consensus(),
+        "summary": summary,
+        "final_state": final_state or {},
+        "agents": agents or {},
+        **extra,
+    }
