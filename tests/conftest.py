@@ -26,6 +26,16 @@ def pytest_configure(config: pytest.Config) -> None:
                    capture_output=True, check=False)
 
 
+@pytest.fixture(autouse=True, scope="session")
+def _working_directory_outside_the_tree(tmp_path_factory):
+    """Launches without --run-dir keep their checkpoints in runs/<run id>/ under the working
+    directory: run every test (and so every process it starts) from a temporary one."""
+    before = os.getcwd()
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    yield
+    os.chdir(before)
+
+
 def shipped(path: Path) -> dict:
     with open(path, "rb") as fh:
         return tomllib.load(fh)

@@ -84,7 +84,7 @@ class Lan:
         err = open(log.with_suffix(".err"), "w")
         return subprocess.Popen(["ip", "netns", "exec", self.hosts[k], sys.executable, "-m",
                                  "agentd", *args], stdout=out, stderr=err, text=True,
-                                cwd=ROOT)
+                                cwd=os.getcwd())   # a temporary directory (conftest)
 
     def python(self, k: int, *args: str) -> subprocess.Popen:
         return subprocess.Popen(["ip", "netns", "exec", self.hosts[k], sys.executable, *args],

@@ -61,12 +61,9 @@ class Observer:
         self.scalars = 0
         self.tokens: list = []
         self.asked = 0
-        self.closing = False
         self._replies: list = []              # (deadline, reply channel) of history queries
 
     def _on_batch(self, payload: bytes) -> None:
-        if self.closing:             # a reply posted before the session closed
-            return
         try:
             batch = wire.decode_telemetry(payload)
         except wire.WireError:
@@ -203,9 +200,7 @@ class Observer:
                     finally:
                         ticker.cancel()
                 self._drain()
-                self.closing = True
         finally:
-            self.closing = True
             self.rec.flush()
             self.rec.disconnect()
             self._merge_segments()
