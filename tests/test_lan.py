@@ -22,6 +22,8 @@ from agentd.formats.topology import load, with_overrides
 from conftest import FIRST, ROOT, SECOND, assert_every_step_recorded
 
 pytestmark = pytest.mark.process
+# Plain-TCP LAN runs need --insecure (secure by default on a LAN); the secure runs are below.
+LAUNCH = ("launch", "--insecure")
 
 
 def _netns_usable() -> str | None:
@@ -147,12 +149,12 @@ def test_two_hosts_explicit_endpoints_bit_identical_and_recorded(lan, tmp_path):
     run_id = f"lan2-{os.getpid()}"
     t_end = "3"
     topo = with_overrides(load(SECOND), t_end=float(t_end))
-    first = net.run(0, "launch", str(SECOND), "--t-end", t_end, "--agents", "1,2",
+    first = net.run(0, *LAUNCH, str(SECOND), "--t-end", t_end, "--agents", "1,2",
                     "--run-id", run_id, "--listen", f"tcp/{net.addresses[0]}:7447",
                     "--expect-observer", "--quiet", "--json", str(tmp_path / "a.json"),
                     log=tmp_path / "a")
     rec = tmp_path / "lan.rrd"
-    second = net.run(1, "launch", str(SECOND), "--t-end", t_end, "--agents", "3,4",
+    second = net.run(1, *LAUNCH, str(SECOND), "--t-end", t_end, "--agents", "3,4",
                      "--run-id", run_id, "--connect", f"tcp/{net.addresses[0]}:7447",
                      "--record", str(rec), "--quiet", "--json", str(tmp_path / "b.json"),
                      log=tmp_path / "b")
@@ -163,6 +165,7 @@ def test_two_hosts_explicit_endpoints_bit_identical_and_recorded(lan, tmp_path):
     assert a["summary"] is None and set(a["agents"]) == {"1", "2"}
     assert b["summary"] is not None and set(b["final_state"]) == {"1", "2", "3", "4"}
     assert "consensus NOT reached" in text(tmp_path / "b.out")
+    assert "warning: --insecure: tcp/10." in text(tmp_path / "a.err")
     assert_matches_reference(b, topo, {i: r["state"] for i, r in
                                        {**a["agents"], **b["agents"]}.items()})
     assert_every_step_recorded(rrd.read(str(rec)), topo)
@@ -178,7 +181,7 @@ def test_three_hosts_through_a_delaying_relay(lan, tmp_path):
                        "--to", "127.0.0.1:7447", "--delay", "5", "--jitter", "2")
     try:
         assert relay.stdout.readline().strip() == "ready"
-        common = ["launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--quiet"]
+        common = [*LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--quiet"]
         t0 = time.monotonic()
         procs = [
             net.run(0, *common, "--agents", "1", "--listen", "tcp/127.0.0.1:7447",
@@ -211,7 +214,7 @@ def test_multicast_scouting_discovery(lan, tmp_path):
     t_end = "1"
     topo = with_overrides(load(FIRST), t_end=float(t_end))
     procs = [
-        net.run(k, "launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--multicast",
+        net.run(k, *LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--multicast",
                 "--listen", f"tcp/{net.addresses[k]}:7447", "--agents", agents, "--quiet",
                 *extra, log=tmp_path / f"m{k}")
         for k, agents, extra in [(0, "1,3", ["--expect-observer"]),
@@ -226,7 +229,7 @@ def test_multicast_scouting_discovery(lan, tmp_path):
 def test_a_host_that_never_comes_up_gives_a_clear_error(lan, tmp_path):
     net = lan(2)
     t0 = time.monotonic()
-    proc = net.run(0, "launch", str(FIRST), "--t-end", "1", "--agents", "1,2", "--run-id",
+    proc = net.run(0, *LAUNCH, str(FIRST), "--t-end", "1", "--agents", "1,2", "--run-id",
                    f"lonely-{os.getpid()}", "--listen", f"tcp/{net.addresses[0]}:7447",
                    "--start-timeout", "3", "--quiet", log=tmp_path / "l")
     (code,) = finish([proc], timeout=60)
@@ -255,10 +258,10 @@ def test_observer_alone_on_a_host_with_a_users_zenoh_config(lan, tmp_path):
 }}
 """)
     procs = [
-        net.run(0, "launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
+        net.run(0, *LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
                 "1,2,3,4", "--listen", f"tcp/{net.addresses[0]}:7447", "--expect-observer",
                 "--quiet", log=tmp_path / "o0"),
-        net.run(1, "launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
+        net.run(1, *LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--agents",
                 "none", "--zenoh-config", str(config), "--record", str(tmp_path / "o.rrd"),
                 "--json", str(tmp_path / "o.json"), "--quiet", log=tmp_path / "o1"),
     ]
@@ -281,7 +284,7 @@ def test_a_host_that_died_resumes_from_its_checkpoints(lan, tmp_path):
     t_end = "60"
     topo = with_overrides(load(FIRST), t_end=float(t_end))
     listen = f"tcp/{net.addresses[0]}:7447"
-    common = ["launch", str(FIRST), "--t-end", t_end, "--run-id", run_id, "--restart",
+    common = [*LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--restart",
               "on-failure", "--checkpoint-every", "200", "--quiet"]
     first = net.run(0, *common, "--agents", "1,2", "--listen", listen, "--expect-observer",
                     "--run-dir", str(tmp_path / "run-a"), "--json", str(tmp_path / "a.json"),
@@ -308,3 +311,85 @@ def test_a_host_that_died_resumes_from_its_checkpoints(lan, tmp_path):
     assert_matches_reference(b, topo, {i: r["state"] for i, r in
                                        {**a["agents"], **b["agents"]}.items()})
     assert_every_step_recorded(rrd.read(str(rec)), topo)
+
+
+PLAIN_TCP_PROBE = """
+import socket, sys
+s = socket.create_connection((sys.argv[1], int(sys.argv[2])), timeout=5)
+s.sendall(bytes(range(64)) * 4)          # not a TLS ClientHello
+s.settimeout(3)
+try:
+    got = s.recv(4096)
+except (TimeoutError, ConnectionResetError):
+    got = b""
+print(got[:1].hex())                     # '' (nothing) or '15' (a TLS alert record)
+"""
+
+
+def test_secure_hosts_refuse_strangers_and_deny_impersonation(lan, tmp_path):
+    """Two hosts in secure mode (mutual TLS, access control from [hosts]); a third host
+    tries, during the run: without a certificate (refused at the handshake), plain TCP to
+    the TLS port (gets nothing), and with host beta's valid certificate posing as alpha's
+    agents 1 and 2 and as the observer (stage values, telemetry with x = 99, liveliness
+    tokens, a forged served window): denied. The run is bit-identical and the recording
+    equals the centralised solution."""
+    import numpy as np
+
+    from agentd.runtime import keys
+    net = lan(3)
+    run_id = f"secure-{os.getpid()}"
+    t_end = "5"
+    listen = f"tls/{net.addresses[0]}:7447"
+    path = tmp_path / "two-hosts.toml"
+    path.write_text(FIRST.read_text() + f"""
+[hosts.alpha]
+agents = ["1", "2"]
+record = true
+listen = "{listen}"
+
+[hosts.beta]
+agents = ["3", "4"]
+""")
+    topo = with_overrides(load(path), t_end=float(t_end))
+    kd = tmp_path / "keys"
+    keys.init(str(kd))
+    for host in ("alpha", "beta"):
+        keys.issue(str(kd), host, addresses=(net.addresses[["alpha", "beta"].index(host)],))
+    rec = tmp_path / "secure.rrd"
+    common = ["launch", str(path), "--t-end", t_end, "--run-id", run_id, "--keys", str(kd),
+              "--quiet"]
+    alpha = net.run(0, *common, "--host", "alpha", "--record", str(rec), "--json",
+                    str(tmp_path / "a.json"), log=tmp_path / "a")
+    rogue = [str(ROOT / "tests" / "rogue_host.py"), "--connect", listen, "--ca",
+             str(kd / "ca.pem"), "--run-id", run_id, "--connect-timeout", "10"]
+    posing = net.python(2, *rogue, "--cert", str(kd / "beta.pem"), "--key",
+                        str(kd / "beta.key"), "--agents", "1,2", "--observer",
+                        "--seconds", "15", "--count", "20000")
+    try:
+        first = json.loads(posing.stdout.readline())
+        assert first["connected"], first                 # the handshake itself succeeds
+        beta = net.run(1, *common, "--host", "beta", "--json", str(tmp_path / "b.json"),
+                       log=tmp_path / "b")
+        stranger = net.python(2, *rogue, "--agents", "1", "--seconds", "2")
+        refused = json.loads(stranger.communicate(timeout=60)[0].splitlines()[0])
+        plain = net.python(2, "-c", PLAIN_TCP_PROBE, net.addresses[0], "7447")
+        answer = plain.communicate(timeout=60)[0].strip()
+        codes = finish([alpha, beta])
+        last = json.loads(posing.communicate(timeout=60)[0].splitlines()[-1])
+    finally:
+        posing.kill()
+    assert refused["connected"] is False, refused
+    assert answer in ("", "15"), answer                 # no Zenoh byte, at most a TLS alert
+    assert last["sent"] > 1000, last
+    assert codes == [1, 0], (text(tmp_path / "a.err"), text(tmp_path / "b.err"))
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b.json").read_text())
+    assert_matches_reference(a, topo, {i: r["state"] for i, r in
+                                       {**a["agents"], **b["agents"]}.items()})
+    recording = rrd.read(str(rec))
+    assert_every_step_recorded(recording, topo)
+    reference = simulate(topo)
+    for agent in topo.agents:
+        assert np.array_equal(recording.values(f"x/{agent.id}"),
+                              np.array(reference.samples[agent.id].columns["x"]))
+    assert "warning" not in text(tmp_path / "a.err") + text(tmp_path / "b.err")

@@ -42,15 +42,33 @@ class RunSettings:
 
 
 @dataclass(frozen=True)
+class HostSpec:
+    """One host of a secure multi-host run (the topology's [hosts] table): the agents it
+    runs, whether it records (runs the observer), and the endpoint its hub listens on."""
+
+    name: str
+    agents: tuple[str, ...]
+    records: bool = False
+    listen: str | None = None
+
+
+@dataclass(frozen=True)
 class Topology:
-    """The whole run: where it came from (`path`, for messages), its name, settings, agents
-    and graph."""
+    """The whole run: where it came from (`path`, for messages), its name, settings, agents,
+    graph, and (optionally) which host runs which agents."""
 
     path: str
     name: str
     settings: RunSettings
     agents: tuple[AgentSpec, ...]
     graph: Graph
+    hosts: tuple[HostSpec, ...] = ()   # empty: no [hosts] table (one host runs everything)
+
+    def host(self, name: str) -> HostSpec | None:
+        return next((h for h in self.hosts if h.name == name), None)
+
+    def host_of(self, agent_id: str) -> HostSpec | None:
+        return next((h for h in self.hosts if agent_id in h.agents), None)
 
     def agent(self, agent_id: str) -> AgentSpec:
         for a in self.agents:

@@ -20,9 +20,19 @@ from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
 from agentd.core.expr import ExpressionError, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
 from agentd.core.plant import PlantParams
-from agentd.core.spec import COUPLINGS, RESTART_POLICIES, AgentSpec, RunSettings, Topology
+from agentd.core.spec import (
+    COUPLINGS,
+    RESTART_POLICIES,
+    AgentSpec,
+    HostSpec,
+    RunSettings,
+    Topology,
+)
 
 ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
+# A host name is a certificate's common name and a file name in the keys directory.
+HOST_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
+MAX_HOSTS = 256
 GAIN_FIELDS = {file_name: attr for attr, file_name in GAIN_FILE_NAMES.items()}
 MIN_DT = 1e-9                 # below this a step is lost in the rounding of t
 MAX_T_END = 1e9               # [s]
@@ -161,7 +171,8 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
 def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS) -> Topology:
     c = _Checker(path)
     c.limits = limits
-    c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges"}, "file")
+    c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges", "hosts"},
+              "file")
     run = c.table(data, "run", "file")
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
                     "checkpoint_every", "restart", "max_restarts"}, "[run]", "run.")
@@ -205,11 +216,67 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= MAX_NAME:
         c.fail("file", "name", f"must be 1-{MAX_NAME} printable characters")
         raise TopologyError(c.problems)
-    topo = Topology(path, name, settings, tuple(agents), graph)
+    hosts = _hosts(c, data.get("hosts"), ids)
+    if c.problems:
+        raise TopologyError(c.problems)
+    topo = Topology(path, name, settings, tuple(agents), graph, hosts)
     _check_initial_values(c, topo)
     if c.problems:
         raise TopologyError(c.problems)
     return topo
+
+
+def _hosts(c: _Checker, raw: Any, ids: tuple[str, ...]) -> tuple[HostSpec, ...]:
+    """[hosts.NAME] tables: agents = [ids], record = bool, listen = "tls/ADDR:PORT". Every
+    agent on exactly one host, at most one recording host (README, "Security")."""
+    if raw is None:
+        return ()
+    if not isinstance(raw, dict) or not raw:
+        c.fail("file", "hosts", "must be a table of [hosts.NAME] tables")
+        return ()
+    if len(raw) > MAX_HOSTS:
+        c.fail("file", "hosts", f"{len(raw)} hosts, more than {MAX_HOSTS}")
+        return ()
+    hosts: list[HostSpec] = []
+    placed: dict[str, str] = {}
+    for name, table in raw.items():
+        where = f"[hosts.{name}]"
+        if not HOST_PATTERN.match(name):
+            c.fail("[hosts]", repr(name), "host names are 1-63 letters, digits, '_', '.' or "
+                                          "'-', starting with a letter or digit")
+            continue
+        if not isinstance(table, dict):
+            c.fail("[hosts]", name, "must be a table (agents = [...], record = ...)")
+            continue
+        c.unknown(table, {"agents", "record", "listen"}, where, f"hosts.{name}.")
+        agents = table.get("agents", [])
+        if not isinstance(agents, list) or not all(isinstance(a, str) for a in agents):
+            c.fail(where, "agents", "must be a list of agent ids (strings)")
+            agents = []
+        for a in agents:
+            if a not in ids:
+                c.fail(where, "agents", f"no agent {a!r} in the file")
+            elif a in placed:
+                c.fail(where, "agents", f"agent {a!r} is already on host {placed[a]!r}")
+            else:
+                placed[a] = name
+        record = table.get("record", False)
+        if not isinstance(record, bool):
+            c.fail(where, "record", "must be true or false")
+            record = False
+        listen = table.get("listen")
+        if listen is not None and not (isinstance(listen, str) and re.fullmatch(
+                r"tls/[A-Za-z0-9.:\[\]-]{1,200}:[0-9]{1,5}", listen)):
+            c.fail(where, "listen", 'must be a TLS endpoint "tls/ADDRESS:PORT"')
+            listen = None
+        hosts.append(HostSpec(name, tuple(agents), record, listen))
+    unplaced = [a for a in ids if a not in placed]
+    if unplaced and hosts:
+        c.fail("[hosts]", "agents", f"agents on no host: {', '.join(unplaced[:10])}")
+    recorders = [h.name for h in hosts if h.records]
+    if len(recorders) > 1:
+        c.fail("[hosts]", "record", f"more than one recording host: {', '.join(recorders)}")
+    return tuple(hosts)
 
 
 def _check_initial_values(c: _Checker, topo: Topology) -> None:

@@ -1,4 +1,4 @@
-"""Command line: `agentd launch | simulate | check | agent | observer`.
+"""Command line: `agentd launch | simulate | check | plot | export | keys | agent | observer`.
 
 Every input is validated here, before any process starts: a bad topology, override, path or
 Zenoh config prints one message per problem and exits with code 2.
@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import argparse
 import errno
+import ipaddress
 import json
 import math
 import os
@@ -15,12 +16,14 @@ import socket
 import stat
 import sys
 from collections.abc import Callable
+from dataclasses import replace
 from pathlib import Path
 
 from agentd.core.spec import RunSettings, Topology
 from agentd.formats import results
 from agentd.formats.topology import (
     DEFAULT_LIMITS,
+    HOST_PATTERN,
     ID_PATTERN,
     Limits,
     TopologyError,
@@ -167,6 +170,30 @@ def _parser() -> argparse.ArgumentParser:
                          "the rest of the run is on other hosts (needs --run-id)")
     sp.add_argument("--expect-observer", action="store_true",
                     help="the run is recorded on another host: wait for its observer")
+    sec = sp.add_argument_group("hosts and security (README, \"Security\")")
+    sec.add_argument("--host", metavar="NAME",
+                     help="run this host's part of the file's [hosts] table (its agents; "
+                          "the observer if it records)")
+    sec.add_argument("--keys", metavar="DIR",
+                     help="secure mode: mutual TLS with the run CA and this host's "
+                          "certificate in DIR, access control from [hosts] (needs --host)")
+    sec.add_argument("--insecure", action="store_true",
+                     help="allow --listen/--connect beyond loopback, --multicast or "
+                          "--zenoh-config without --keys (anyone on the network can join)")
+
+    sp = sub.add_parser("keys", help="make a run CA and host certificates (secure mode)")
+    ks = sp.add_subparsers(dest="keys_command", required=True)
+    k = ks.add_parser("init", help="make the run CA in DIR (ca.pem, ca.key)")
+    k.add_argument("dir", metavar="DIR")
+    k.add_argument("--days", type=count, default=3650, help="validity (default 3650)")
+    k.add_argument("--force", action="store_true", help="replace an existing CA")
+    k = ks.add_parser("issue", help="issue DIR/NAME.pem and DIR/NAME.key for one host")
+    k.add_argument("dir", metavar="DIR")
+    k.add_argument("--host", required=True, metavar="NAME", help="host name (the CN)")
+    k.add_argument("--address", action="append", default=[], metavar="IP",
+                   help="an IP address of the host, added to the certificate (repeatable)")
+    k.add_argument("--days", type=count, default=365, help="validity (default 365)")
+    k.add_argument("--force", action="store_true", help="replace an existing certificate")
 
     sp = sub.add_parser("simulate", help="centralised reference solver, one process, no Zenoh")
     common(sp, net=False)
@@ -244,7 +271,7 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _network(args: argparse.Namespace) -> NetworkOptions:
+def _network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise InputError(f"{args.zenoh_config}: --zenoh-config: file not found")
     net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config,
@@ -253,6 +280,8 @@ def _network(args: argparse.Namespace) -> NetworkOptions:
         build(net)
     except ZenohConfigError as exc:
         raise InputError(f"--zenoh-config/--connect/--listen: {exc}") from None
+    if launch:
+        _insecure_check(args, net)
     for endpoint in net.listen:
         _check_listen(endpoint)
     return net
@@ -344,10 +373,130 @@ def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] |
     return ids
 
 
+LOOPBACK_NAMES = ("localhost",)
+
+
+def _beyond_loopback(endpoint: str) -> bool:
+    """An IP endpoint whose address is not loopback (Unix sockets never are)."""
+    proto, _, rest = endpoint.partition("/")
+    if proto not in ("tcp", "udp", "tls", "quic", "ws"):
+        return False
+    host = rest.split("#", 1)[0].rpartition(":")[0].strip("[]")
+    if host in LOOPBACK_NAMES:
+        return False
+    try:
+        return not ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return True                     # a host name: may resolve anywhere
+
+
+def _host_part(args: argparse.Namespace, topo: Topology) -> None:
+    """--host NAME: this host's agents and recording role from the [hosts] table."""
+    if args.host is None:
+        if args.keys:
+            raise InputError("--keys: needs --host NAME (the certificate to use)")
+        return
+    if not HOST_PATTERN.match(args.host):
+        raise InputError(f"--host: {args.host!r}: not a host name")
+    if not topo.hosts:
+        if args.agents is not None or args.expect_observer:
+            raise InputError("--host: the file has no [hosts] table; without one, --host runs "
+                             "every agent here")
+        return
+    spec = topo.host(args.host)
+    if spec is None:
+        raise InputError(f"{args.topology}: --host: no host {args.host!r} in [hosts] "
+                         f"(hosts: {', '.join(h.name for h in topo.hosts)})")
+    if args.agents is not None:
+        raise InputError("--agents: not with --host (the [hosts] table says which agents run "
+                         "here)")
+    if not args.run_id and len(topo.hosts) > 1:
+        raise InputError("--host: a run split across hosts needs the same --run-id on every "
+                         "host")
+    recorder = next((h.name for h in topo.hosts if h.records), None)
+    if args.record and recorder != args.host:
+        raise InputError(f"--record: host {args.host!r} does not record this run"
+                         + (f" ({recorder!r} does)" if recorder else
+                            " (no host has record = true)"))
+    if recorder == args.host and not args.record:
+        raise InputError(f"--record: host {args.host!r} records this run ([hosts.{args.host}] "
+                         f"record = true): give --record FILE")
+    if args.expect_observer:
+        raise InputError("--expect-observer: not with --host (the [hosts] table says who "
+                         "records)")
+    args.agents = ",".join(spec.agents) or "none"
+    args.expect_observer = recorder is not None and recorder != args.host
+    if spec.listen and not args.listen:
+        args.listen = [spec.listen]
+    # Hubs link directly, each to every host before it in the table (a full mesh: the
+    # access control trusts a link for its own host's keys only, so nothing is relayed).
+    for other in topo.hosts[:topo.hosts.index(spec)]:
+        if other.listen and other.listen not in args.connect:
+            args.connect.append(other.listen)
+
+
+def _secure_network(args: argparse.Namespace, topo: Topology, net: NetworkOptions,
+                    run_id: str) -> NetworkOptions:
+    """--keys: the same network, over mutual TLS, with the hub's access control."""
+    from agentd.formats.access_policy import access_control
+    from agentd.runtime.keys import KeysError, for_host
+    if args.zenoh_config:
+        raise InputError("--keys: not with --zenoh-config (agentd configures TLS and the "
+                         "access control itself)")
+    for flag, endpoints in (("--listen", net.listen), ("--connect", net.connect)):
+        for endpoint in endpoints:
+            if not endpoint.startswith("tls/"):
+                raise InputError(f"{flag}: {endpoint}: secure mode links hosts over TLS "
+                                 f"only: use tls/ADDRESS:PORT")
+    try:
+        tls = for_host(args.keys, args.host)
+    except KeysError as exc:
+        raise InputError(str(exc)) from None
+    access = json.dumps(access_control(topo, run_id, args.host))
+    secure = replace(net, tls=tls, access=access)
+    try:
+        build(secure)
+    except ZenohConfigError as exc:
+        raise InputError(f"--keys: {exc}") from None
+    return secure
+
+
+def _insecure_check(args: argparse.Namespace, net: NetworkOptions) -> None:
+    beyond = [e for e in net.listen + net.connect if _beyond_loopback(e)]
+    reasons = beyond + (["--multicast"] if net.multicast else []) \
+        + ([f"--zenoh-config {net.config_file}"] if net.config_file else [])
+    if not reasons or args.keys:
+        return
+    if not args.insecure:
+        raise InputError(f"{', '.join(reasons)}: reaches beyond this machine without "
+                         f"authentication; give --keys DIR --host NAME (README, "
+                         f"\"Security\"), or --insecure to allow anyone on the network in")
+    print(f"warning: --insecure: {', '.join(reasons)}: any host that reaches these "
+          f"endpoints can join, read and steer this run", file=sys.stderr)
+
+
+def cmd_keys(args: argparse.Namespace) -> int:
+    from agentd.runtime import keys
+    try:
+        if args.keys_command == "init":
+            written = keys.init(args.dir, days=args.days, force=args.force)
+        else:
+            if not HOST_PATTERN.match(args.host):
+                raise InputError(f"--host: {args.host!r}: not a host name")
+            written = keys.issue(args.dir, args.host, addresses=tuple(args.address),
+                                 days=args.days, force=args.force)
+    except keys.KeysError as exc:
+        raise InputError(str(exc)) from None
+    for path in written:
+        print(path)
+    return 0
+
+
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
-    net = _network(args)
+    _host_part(args, topo)
+    net = _network(args, launch=True)
     _output_path(args.record, "--record", args)
     _output_path(args.json, "--json", args)
     if args.record and args.json and Path(args.record).resolve() == Path(args.json).resolve():
@@ -361,6 +510,8 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if args.resume and not args.run_id:
         raise InputError("--resume: needs the --run-id of the run to rejoin")
     run_id = _run_id(args.run_id) or launcher.new_run_id()
+    if args.keys:
+        net = _secure_network(args, topo, net, run_id)
     args.run_dir = _run_dir(args, run_id)
     opts = launcher.LaunchOptions(run_id=run_id, record=args.record,
                                   child_args=_child_args(args), agents=agents,
@@ -515,7 +666,7 @@ def cmd_export(args: argparse.Namespace) -> int:
     return 0
 
 
-COMMANDS = {"launch": cmd_launch, "simulate": cmd_simulate, "check": cmd_check,
+COMMANDS = {"launch": cmd_launch, "keys": cmd_keys, "simulate": cmd_simulate, "check": cmd_check,
             "plot": cmd_plot, "export": cmd_export, "agent": cmd_agent,
             "observer": cmd_observer}
 

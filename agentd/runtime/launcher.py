@@ -18,9 +18,11 @@ import asyncio
 import json
 import os
 import secrets
+import shutil
 import signal
 import socket
 import sys
+import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
@@ -88,6 +90,7 @@ class Launcher:
         self.failed: list[tuple[str, int]] = []
         self.interrupted = False
         self._stop = asyncio.Event()
+        self._private_dir: str | None = None     # secure mode: holds the hub's Unix socket
 
     def _command(self, role: str, *extra: str) -> list[str]:
         return [sys.executable, "-m", "agentd", role, self.topo.path,
@@ -235,16 +238,26 @@ class Launcher:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.add_signal_handler(sig, self._interrupt)
         self.t0 = time.perf_counter()
-        local = free_loopback_endpoint()
-        if self.net.is_lan:
+        if self.net.tls:
+            # Secure mode: the hub is a router speaking mutual TLS to other hosts under its
+            # access control; local children reach it over a Unix socket in a directory
+            # only this user can enter (mkdtemp: 0700).
+            self._private_dir = tempfile.mkdtemp(prefix="agentd-")
+            local = f"unixsock-stream/{self._private_dir}/hub.sock"
+            hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
+            self.child_net = NetworkOptions(connect=(local,), mode="client")
+        elif self.net.is_lan:
+            local = free_loopback_endpoint()
             hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
             self.child_net = NetworkOptions(connect=(local,), mode="client")
         else:
+            local = free_loopback_endpoint()
             hub_net = NetworkOptions(listen=(local,))
             self.child_net = NetworkOptions(connect=(local,))
         try:
             hub = open_session(hub_net)
         except Exception as exc:        # zenoh.ZError: e.g. an endpoint that cannot be bound
+            self._remove_private_dir()
             self._say(f"launcher: cannot open the Zenoh hub: {exc}")
             self._write_json({"status": "failed", "reasons": [f"Zenoh hub: {exc}"],
                               "run_id": self.opts.run_id})
@@ -282,9 +295,15 @@ class Launcher:
             if any(c.proc.returncode is None for c in self.children):
                 await self._terminate()
             hub.close()
+            self._remove_private_dir()
         if sys.stderr.isatty() and not self.opts.quiet:
             print(file=sys.stderr)
         return self._report(time.perf_counter() - self.t0)
+
+    def _remove_private_dir(self) -> None:
+        if self._private_dir:
+            shutil.rmtree(self._private_dir, ignore_errors=True)
+            self._private_dir = None
 
     async def _already_running(self, hub) -> list[str]:
         """Agents we would start (or the observer) already alive under this run id."""

@@ -11,6 +11,8 @@ from dataclasses import dataclass
 
 import zenoh
 
+from agentd.runtime.keys import TlsFiles
+
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 
 
@@ -30,6 +32,8 @@ class NetworkOptions:
     mode: str = "peer"                   # "router": a hub on a LAN; "client": its children
     gossip: bool = True                  # off for a LAN hub (other hosts via its links only)
     extra_listen: tuple[str, ...] = ()   # added to the listeners (the hub's loopback face)
+    tls: TlsFiles | None = None          # secure mode: mutual TLS with the run CA
+    access: str | None = None            # secure mode: access_control section, as JSON
 
     @property
     def is_lan(self) -> bool:
@@ -87,6 +91,18 @@ def build(options: NetworkOptions) -> zenoh.Config:
         _insert(config, "scouting/multicast/listen", True)
         _insert(config, "scouting/multicast/autoconnect",
                 {"router": ["router"], "peer": ["router", "peer"]})
+    if options.tls:
+        _insert(config, "transport/link/tls", {
+            "root_ca_certificate": options.tls.ca, "enable_mtls": True,
+            "listen_certificate": options.tls.certificate,
+            "listen_private_key": options.tls.key,
+            "connect_certificate": options.tls.certificate,
+            "connect_private_key": options.tls.key,
+            # Peers are identified by the CA and their certificate's CN (the access control
+            # keys on it), not by the address they were reached at.
+            "verify_name_on_connect": False})
+    if options.access:
+        _insert(config, "access_control", json.loads(options.access))
     return config
 
 
