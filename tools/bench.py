@@ -151,6 +151,65 @@ def observer_run(path: Path, tmp: Path) -> dict:
     return r
 
 
+# --- 7. secure mode -------------------------------------------------------------------
+
+def split_run(tmp: Path, keydir: Path, t_end: str, secure: bool) -> dict:
+    """Paper case 1 as two "hosts" (two launchers, agents 1, 2 and 3, 4) joined hub to hub
+    on loopback: plain TCP, or mutual TLS with the access control (--keys)."""
+    import socket
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    path = tmp / f"split-{secure}.toml"
+    path.write_text(PAPER[1].read_text() + f"""
+[hosts.alpha]
+agents = ["1", "2"]
+listen = "tls/127.0.0.1:{port}"
+
+[hosts.beta]
+agents = ["3", "4"]
+""")
+    run_id = f"bench-{os.getpid()}-{port}"
+    sides = []
+    for host, plain in (("alpha", ["--agents", "1,2", "--listen", f"tcp/127.0.0.1:{port}"]),
+                        ("beta", ["--agents", "3,4", "--connect", f"tcp/127.0.0.1:{port}"])):
+        out = tmp / f"{host}-{secure}.json"
+        extra = ["--keys", str(keydir), "--host", host] if secure else plain
+        sides.append((out, subprocess.Popen(
+            [sys.executable, "-m", "agentd", "launch", str(path), "--quiet", "--json",
+             str(out), "--t-end", t_end, "--run-id", run_id, "--start-timeout", "120",
+             "--run-dir", str(tmp / f"run-{host}-{secure}"), "--force", *extra],
+            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)))
+    agents = {}
+    for out, proc in sides:
+        _, err = proc.communicate(timeout=1800)
+        if proc.returncode not in (0, 1):
+            raise RuntimeError(f"split run (secure={secure}) failed: {err[-2000:]}")
+        agents.update(json.loads(out.read_text())["agents"])
+    steps = round(float(t_end) / load(path).settings.dt)
+    stages = steps * 4 + 1
+    run_s = max(a["run_s"] for a in agents.values())
+    return {"run_s": run_s, "agent_stages_per_s": len(agents) * stages / run_s,
+            "cpu_us_per_agent_stage": 1e6 * sum(a["run_cpu_s"] for a in agents.values())
+            / (len(agents) * stages),
+            "final": {i: a["state"] for i, a in agents.items()}}
+
+
+def secure_mode(tmp: Path, reps: int, t_end: str) -> dict:
+    from agentd.runtime import keys
+    kd = tmp / "keys"
+    keys.init(str(kd))
+    for host in ("alpha", "beta", "solo"):
+        keys.issue(str(kd), host)
+    out = {"t_end": float(t_end), "one_host": {}, "two_hosts": {}}
+    for label, args in (("plain", []), ("secure", ["--keys", str(kd), "--host", "solo"])):
+        out["one_host"][label] = repeat(reps, lambda a=args: launch(PAPER[1], "--t-end",
+                                                                    t_end, *a))
+    for label, secure in (("plain", False), ("secure", True)):
+        out["two_hosts"][label] = repeat(reps, lambda s=secure: split_run(tmp, kd, t_end, s))
+    return out
+
+
 # --- 4. centralised solvers -----------------------------------------------------------
 
 def centralised(topo, solver) -> dict:
@@ -262,6 +321,9 @@ def main() -> None:
                     for k in (0, 100, 500)],
                 "recovery": repeat(reps, lambda: recovery(PAPER[1], "100", 4000)),
             }
+
+        log("secure mode: TLS and access control vs plain (paper case 1)")
+        results["secure"] = secure_mode(tmp, reps, "5" if a.quick else "15")
 
         if a.full:
             log("paper cases end to end, recorded")
@@ -383,6 +445,30 @@ def write_markdown(r: dict, path: Path) -> None:
                   "| resumed from step | "
                   + ", ".join(str(x["resumed_from"]) for x in rs["recovery"]) + " |",
                   f"| run status | {', '.join(x['status'] for x in rs['recovery'])} |"]
+
+    if "secure" in r:
+        sec = r["secure"]
+        lines += ["", f"## 7. Secure mode: TLS and access control (paper case 1, t_end = "
+                  f"{sec['t_end']:g} s, exact, not recorded)", "",
+                  "Ratio: agent-stages/s of the secure run over the plain run, both measured "
+                  "here. One host: the children reach the hub over a Unix socket under the "
+                  "access control (secure) or are gossiping peers on loopback TCP (plain). Two "
+                  "hosts: two launchers on this machine joined hub to hub on loopback, over "
+                  "mutual TLS with the access control (secure) or plain TCP (plain).", "",
+                  "| set-up | plain agent-stages/s | secure agent-stages/s | ratio | "
+                  "CPU us per agent-stage plain / secure | same final states |",
+                  "|---|---|---|---|---|---|"]
+        for label, key in (("one host", "one_host"), ("two hosts", "two_hosts")):
+            plain, secure = sec[key]["plain"], sec[key]["secure"]
+            p_rate = stats([x["agent_stages_per_s"] for x in plain])
+            s_rate = stats([x["agent_stages_per_s"] for x in secure])
+            same = all(x["final"] == plain[0]["final"] for x in plain + secure)
+            lines.append(
+                f"| {label} | {fmt(p_rate)} | {fmt(s_rate)} | "
+                f"{s_rate['median'] / p_rate['median']:.2f} | "
+                f"{stats([x['cpu_us_per_agent_stage'] for x in plain])['median']:.0f} / "
+                f"{stats([x['cpu_us_per_agent_stage'] for x in secure])['median']:.0f} | "
+                f"{same} |")
 
     if "paper" in r:
         lines += ["", "## 5. The paper's cases end to end (launcher, exact, recorded)", "",
