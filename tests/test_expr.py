@@ -115,8 +115,45 @@ def test_only_whitelisted_names_calls_and_nodes_compile(expression):
         return
     assert not tainted, f"compiled a tainted expression {text!r}"
     assert isinstance(fn([0.5]), float)
+    generated = compile_vector([text], ("x",))       # the generated source: same floats
+    for x in (0.5, -3.0, 0.0, 1e300):
+        assert struct_bits(generated([x])[0]) == struct_bits(fn([x])), (text, x)
 
 
 def test_vector_regressor():
     phi = compile_vector(["x", "x**2", "1"], ("x",))
     assert phi([3.0]) == [3.0, 9.0, 1.0]
+
+
+GENERATED_CASES = ["sin(x)", "cos(x**2)", "0.5*x**2 + 1", "x*sin(x)", "-x + +v - -1e-300",
+                   "x/v", "x**v", "log(x) + sqrt(v)", "atan2(x, v) * pi - e", "1/(x - x)",
+                   "sign(x) * abs(v) ** 0.5", "exp(x*1e3)", "tanh(x)*cosh(v)/sinh(x+v)",
+                   "1e999 * x", "2**-1074 * x", "log10(abs(x) + 1) - asin(v/10)"]
+GENERATED_VALUES = [0.0, -0.0, 1.0, -1.5, 3.25, 1e-310, 1e308, -1e308, math.inf, -math.inf,
+                    math.nan, 7.0, -2.0]
+
+
+def test_the_generated_regressor_gives_the_closures_floats_bit_for_bit():
+    from agentd.core.expr import _generated
+    generated = _generated(GENERATED_CASES, ["x", "v"])
+    assert generated is not None
+    closures = [compile_expression(t, ["x", "v"]) for t in GENERATED_CASES]
+    for x in GENERATED_VALUES:
+        for v in GENERATED_VALUES:
+            got = generated([x, v])
+            want = [c([x, v]) for c in closures]
+            assert [struct_bits(a) for a in got] == [struct_bits(b) for b in want], (x, v)
+    assert compile_vector(GENERATED_CASES, ["x", "v"]).__name__ == "phi"
+
+
+def test_a_regressor_too_nested_for_the_compiler_keeps_the_closures():
+    from agentd.core.expr import _generated
+    chain = "+".join(["x"] * 400)          # one level in the file, 399 in generated source
+    assert _generated([chain], ["x"]) is None
+    phi = compile_vector(["(" * 150 + "x" + ")" * 150, chain], ["x"])
+    assert phi.__name__ == "<lambda>" and phi([2.0]) == [2.0, 800.0]
+
+
+def struct_bits(value: float) -> bytes:
+    import struct
+    return struct.pack("<d", value)

@@ -48,6 +48,33 @@ def test_views_show_the_whole_run_and_agents_keep_their_colour(recorded):
     assert rec.run["agents"] == ["1", "2", "3", "4"]
 
 
+def _time_series_views(container):
+    import rerun.blueprint as rrb
+    for item in container.contents:
+        if isinstance(item, rrb.TimeSeriesView):
+            yield item
+        elif hasattr(item, "contents") and not isinstance(item, rrb.View):
+            yield from _time_series_views(item)
+
+
+@pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])
+def test_every_view_of_the_blueprint_spans_the_whole_run_in_seconds(path):
+    bp = recording.blueprint(load(path))
+    views = list(_time_series_views(bp.root_container))
+    assert len(views) >= 7
+    for view in views:
+        span = view.properties["TimeAxis"].view_range.pa_array
+        for side in ("start", "end"):
+            union = span.field(side)
+            kind = union.type[union.type_codes[0].as_py()].name
+            assert kind == "Infinite", (view.name, side, kind)
+        assert 0 < len(view.name) <= 20, view.name           # fits a tab title
+    assert bp.time_panel.timeline == recording.TIMELINE == "sim_time"
+    grid = [v.origin for v in _time_series_views(bp.root_container.contents[0])]
+    second = load(path).settings.order == 2
+    assert grid == ["/x", "/v" if second else "/z", "/theta_hat", "/zeta"]
+
+
 def test_first_order_grid_has_no_empty_cell():
     bp = recording.blueprint(load(FIRST))
     grid = bp.root_container.contents[0]

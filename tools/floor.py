@@ -1,13 +1,18 @@
 """The floor: a ring of N Zenoh Python processes that only exchange small msgpack messages in
 lockstep (no mathematics, no recording), with agentd's session settings.
 
-    python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|queue|asyncio]
+    python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|ring|ring-poll|queue|asyncio]
+        [--express | --no-express] [--lowlatency] [--runtime RON] [--affinity] [--unix]
 
 Process i listens to process i-1 only. In every round each process publishes {r, x} and waits
 for its neighbour's message of the same round. Prints one JSON line: agent-stage exchanges
 per second and CPU microseconds per agent-stage (all threads of the ring's processes).
-Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv: what agentd uses), `queue`
+Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv), `ring` (Zenoh ring channel,
+blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop), `queue`
 (Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe).
+Process configurations (issue #12's levers): publisher `--express`, Zenoh's low-latency
+transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
+one CPU per member (`--affinity`), Unix-socket links instead of loopback TCP (`--unix`).
 """
 
 from __future__ import annotations
@@ -15,10 +20,13 @@ from __future__ import annotations
 import argparse
 import asyncio
 import json
+import os
 import queue
 import resource
+import shutil
 import subprocess
 import sys
+import tempfile
 import time
 
 import msgpack
@@ -44,9 +52,15 @@ def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 
     tokens.undeclare()
 
 
-def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str) -> dict:
-    session = open_session(NetworkOptions(connect=(connect,)))
-    pub = session.declare_publisher(f"floor/{run}/{i}", express=True,
+def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
+           opts: argparse.Namespace) -> dict:
+    if opts.affinity:
+        cpus = sorted(os.sched_getaffinity(0))
+        os.sched_setaffinity(0, {cpus[i % len(cpus)]})
+    listen = (f"unixsock-stream/{opts.unix}/m{i}.sock",) if opts.unix else ()
+    session = open_session(NetworkOptions(connect=(connect,), listen=listen,
+                                          tuning=tuning(opts)))
+    pub = session.declare_publisher(f"floor/{run}/{i}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
     left = f"floor/{run}/{(i - 1) % n}"
     pending: set[int] = set()
@@ -62,6 +76,8 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str) -> di
 
     if recv == "fifo":
         sub = session.declare_subscriber(left, zenoh.handlers.FifoChannel(1 << 14))
+    elif recv in ("ring", "ring-poll"):
+        sub = session.declare_subscriber(left, zenoh.handlers.RingChannel(1 << 10))
     elif recv == "queue":
         sub = session.declare_subscriber(left, lambda s: inbox.put(s.payload.to_bytes()))
     else:
@@ -74,7 +90,13 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str) -> di
         for r in range(rounds):
             pub.put(msgpack.packb({"r": r, "x": 1.0}))
             while r not in pending:
-                raw = sub.recv().payload.to_bytes() if recv == "fifo" else inbox.get()
+                if recv == "ring-poll":
+                    sample = sub.try_recv()
+                    if sample is None:
+                        continue
+                    raw = sample.payload.to_bytes()
+                else:
+                    raw = sub.recv().payload.to_bytes() if recv != "queue" else inbox.get()
                 pending.add(msgpack.unpackb(raw)["r"])
             pending.discard(r)
 
@@ -101,22 +123,39 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str) -> di
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def ring(n: int, rounds: int, recv: str = "fifo") -> dict:
+def tuning(opts: argparse.Namespace) -> str | None:
+    if not opts.lowlatency:
+        return None
+    return json.dumps({"transport/unicast/lowlatency": True,
+                       "transport/unicast/qos/enabled": False})
+
+
+def ring(n: int, rounds: int, recv: str, opts: argparse.Namespace) -> dict:
     """Run the floor once; figures over all members."""
     run = f"{time.time_ns()}"
-    endpoint = free_loopback_endpoint()
-    hub = open_session(NetworkOptions(listen=(endpoint,)))
+    private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.unix else None
+    endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
+    hub = open_session(NetworkOptions(listen=(endpoint,), tuning=tuning(opts)))
+    flags = [*(["--express"] if opts.express else ["--no-express"]),
+             *(["--lowlatency"] if opts.lowlatency else []),
+             *(["--affinity"] if opts.affinity else []),
+             *(["--unix-dir", private] if private else [])]
+    env = {**os.environ, **({"ZENOH_RUNTIME": opts.runtime} if opts.runtime else {})}
     try:
         procs = [subprocess.Popen(
             [sys.executable, __file__, "--member", str(i), "--agents", str(n), "--rounds",
-             str(rounds), "--run", run, "--connect", endpoint, "--recv", recv],
-            stdout=subprocess.PIPE, text=True) for i in range(n)]
+             str(rounds), "--run", run, "--connect", endpoint, "--recv", recv, *flags],
+            stdout=subprocess.PIPE, text=True, env=env) for i in range(n)]
         results = [json.loads(p.communicate(timeout=600)[0]) for p in procs]
     finally:
         hub.close()
+        if private:
+            shutil.rmtree(private, ignore_errors=True)
     wall = max(r["wall_s"] for r in results)
     cpu = sum(r["cpu_s"] for r in results)
-    return {"recv": recv, "agents": n, "rounds": rounds, "wall_s": wall,
+    return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
+            "runtime": opts.runtime, "affinity": opts.affinity, "unix": opts.unix,
+            "agents": n, "rounds": rounds, "wall_s": wall,
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
             "rss_mb": max(r["rss_mb"] for r in results)}
@@ -126,15 +165,23 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--rounds", type=int, default=20000)
-    p.add_argument("--recv", choices=["fifo", "queue", "asyncio"], default="fifo")
+    p.add_argument("--recv", choices=["fifo", "ring", "ring-poll", "queue", "asyncio"],
+                   default="ring")
+    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--lowlatency", action="store_true")
+    p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON)")
+    p.add_argument("--affinity", action="store_true")
+    p.add_argument("--unix", action="store_true")
+    p.add_argument("--unix-dir", help=argparse.SUPPRESS)
     p.add_argument("--member", type=int, help=argparse.SUPPRESS)
     p.add_argument("--run", help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
     a = p.parse_args()
     if a.member is not None:
-        print(json.dumps(member(a.run, a.member, a.agents, a.rounds, a.connect, a.recv)))
+        a.unix = a.unix_dir
+        print(json.dumps(member(a.run, a.member, a.agents, a.rounds, a.connect, a.recv, a)))
     else:
-        print(json.dumps(ring(a.agents, a.rounds, a.recv)))
+        print(json.dumps(ring(a.agents, a.rounds, a.recv, a)))
 
 
 if __name__ == "__main__":

@@ -1,7 +1,10 @@
 """Whitelist evaluator for regressor expressions phi_i(x) / phi_i(x, v).
 
 A topology file never executes code: an expression is parsed with `ast`, every node is checked
-against a whitelist, and the tree is turned into plain Python closures. Allowed: numbers,
+against a whitelist, and the checked tree is turned into Python: closures (the numpy backend)
+or, for the scalar backend, one function whose source agentd writes itself from the checked
+nodes only (numbers as float literals, the variables, and calls of agentd's own safe
+helpers), compiled once with no builtins. Allowed: numbers,
 the variables given (x, and v for second-order agents), the constants pi and e, the operators
 + - * / ** and unary +/-, and the functions in FUNCTIONS. Everything else is refused.
 
@@ -147,6 +150,53 @@ def _build(node: ast.AST, slots: dict[str, int], functions: dict, binary: dict) 
 
 def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str = "math"
                    ) -> Callable[..., list[float]]:
-    """phi(values) -> [phi_1, ..., phi_l] from one expression per component."""
+    """phi(values) -> [phi_1, ..., phi_l] from one expression per component. The scalar
+    backend gives one generated function (the same operations in the same order as the
+    closures, so the same floats); the numpy backend gives the closures."""
     parts = [compile_expression(t, variables, backend) for t in texts]
-    return lambda vals: [p(vals) for p in parts]
+    generated = _generated(texts, variables) if backend == "math" else None
+    return generated or (lambda vals: [p(vals) for p in parts])
+
+
+def _generated(texts: Sequence[str], variables: Sequence[str]
+               ) -> Callable[..., list[float]] | None:
+    """Python source for the whole vector, written from the already-checked trees."""
+    names: dict[str, object] = {}
+
+    def bind(value: object) -> str:
+        name = f"_k{len(names)}"
+        names[name] = value
+        return name
+    slots = {name: f"_v{k}" for k, name in enumerate(variables)}
+    helpers = {op: bind(fn) for op, fn in _BINARY.items() if op in (ast.Div, ast.Pow)}
+    calls = {name: bind(fn) for name, (_, fn) in FUNCTIONS.items()}
+    symbols = {ast.Add: "+", ast.Sub: "-", ast.Mult: "*"}
+
+    def source(node: ast.AST) -> str:
+        if isinstance(node, ast.Constant):
+            number = float(node.value)
+            return repr(number) if math.isfinite(number) else bind(number)
+        if isinstance(node, ast.Name):
+            return slots[node.id] if node.id in slots else bind(CONSTANTS[node.id])
+        if isinstance(node, ast.UnaryOp):
+            inner = source(node.operand)
+            return f"(-{inner})" if isinstance(node.op, ast.USub) else inner
+        if isinstance(node, ast.BinOp):
+            left, right = source(node.left), source(node.right)
+            if type(node.op) in symbols:
+                return f"({left} {symbols[type(node.op)]} {right})"
+            return f"{helpers[type(node.op)]}({left}, {right})"
+        if isinstance(node, ast.Call):
+            return f"{calls[node.func.id]}({', '.join(source(a) for a in node.args)})"
+        raise ExpressionError(f"{type(node).__name__} is not allowed")  # checked before
+
+    try:
+        body = ", ".join(source(ast.parse(t.strip(), mode="eval").body) for t in texts)
+        unpack = "".join(f"    {slot} = vals[{k}]\n" for k, slot in enumerate(slots.values()))
+        code = compile(f"def phi(vals):\n{unpack}    return [{body}]\n", "<regressor>",
+                       "exec")
+    except (SyntaxError, RecursionError, MemoryError):
+        return None              # nested beyond the compiler's limits: keep the closures
+    namespace: dict[str, object] = {"__builtins__": {}, **names}
+    exec(code, namespace)        # agentd's own source, built from checked nodes only
+    return namespace["phi"]  # type: ignore[return-value]

@@ -170,6 +170,9 @@ def _parser() -> argparse.ArgumentParser:
                          "the rest of the run is on other hosts (needs --run-id)")
     sp.add_argument("--expect-observer", action="store_true",
                     help="the run is recorded on another host: wait for its observer")
+    sp.add_argument("--pin-cpus", action="store_true",
+                    help="pin each process to one CPU, round robin (measured slower for "
+                         "agentd on 2 cores: BENCHMARKS.md)")
     sec = sp.add_argument_group("hosts and security (README, \"Security\")")
     sec.add_argument("--host", metavar="NAME",
                      help="run this host's part of the file's [hosts] table (its agents; "
@@ -518,6 +521,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
                                   expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet, resume=args.resume,
+                                  pin_cpus=args.pin_cpus,
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)
     return launcher.main(topo, opts, net)

@@ -33,6 +33,7 @@ from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
+from agentd.runtime.placement import child_environment
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
@@ -70,6 +71,7 @@ class LaunchOptions:
     quiet: bool = False
     resume: bool = False                   # this host's processes continue from checkpoints
     error_estimate: Callable[[], dict | None] | None = None   # a centralised side run
+    pin_cpus: bool = False                 # each child on one CPU, round robin (placement)
 
 
 @dataclass
@@ -98,10 +100,13 @@ class Launcher:
                 *self.opts.child_args, *self.child_net.to_args(), *extra]
 
     async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process:
+        index = next((k for k, c in enumerate(self.children) if c.command == cmd),
+                     len(self.children))               # a restarted child keeps its CPU
         return await asyncio.create_subprocess_exec(
             *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
             stdin=asyncio.subprocess.DEVNULL, start_new_session=True,
-            env={**os.environ, PARENT_ENV: str(os.getpid())})
+            env={**os.environ, PARENT_ENV: str(os.getpid()),
+                 **child_environment(index, self.opts.pin_cpus)})
 
     async def _spawn(self, name: str, cmd: list[str]) -> None:
         if self.opts.resume:

@@ -17,6 +17,8 @@ import sys
 import threading
 from collections.abc import Awaitable, Callable
 
+from agentd.runtime.placement import pin_self
+
 EXIT_SIGNAL = 130
 PARENT_ENV = "AGENTD_PARENT_PID"   # set by the launcher for its children
 PR_SET_PDEATHSIG = 1
@@ -64,6 +66,8 @@ def watch_parent() -> bool:
 def run_process(main: Callable[[], Awaitable[int]], stopped: str) -> int:
     """Run `main()` in a new event loop. SIGINT/SIGTERM or the parent's death cancel it;
     then print `stopped` (unless the parent is gone) and give exit code 130."""
+
+    pin_self()
 
     async def runner() -> int:
         task = asyncio.current_task()

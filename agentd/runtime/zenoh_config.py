@@ -34,6 +34,7 @@ class NetworkOptions:
     extra_listen: tuple[str, ...] = ()   # added to the listeners (the hub's loopback face)
     tls: TlsFiles | None = None          # secure mode: mutual TLS with the run CA
     access: str | None = None            # secure mode: access_control section, as JSON
+    tuning: str | None = None            # {config key: value} as JSON, applied last
 
     @property
     def is_lan(self) -> bool:
@@ -103,6 +104,8 @@ def build(options: NetworkOptions) -> zenoh.Config:
             "verify_name_on_connect": False})
     if options.access:
         _insert(config, "access_control", json.loads(options.access))
+    for key, value in json.loads(options.tuning or "{}").items():
+        _insert(config, key, value)
     return config
 
 
