@@ -3,6 +3,8 @@ files, `agentd plot` and `agentd export`."""
 
 from __future__ import annotations
 
+import os
+import shutil
 import subprocess
 import sys
 
@@ -15,7 +17,7 @@ from agentd.core.reference import simulate
 from agentd.formats import recording, rrd
 from agentd.formats.topology import load, with_overrides
 
-from conftest import FIRST, SECOND, agentd
+from conftest import FIRST, ROOT, SECOND, agentd
 
 matplotlib = pytest.importorskip("matplotlib")   # the .[plot] extra; .[test] installs it
 
@@ -180,3 +182,26 @@ def test_export_and_plot_refuse_what_is_not_a_recording(tmp_path):
         done = agentd(*args, timeout=60)
         assert done.returncode == 2 and "no such recording" in done.stderr
         assert "Traceback" not in done.stderr
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (shutil.which("chromium") and shutil.which("unshare")
+                         and os.geteuid() == 0),
+                    reason="needs Debian's chromium, unshare and root (tools/screenshot.py)")
+def test_the_web_viewer_screenshot_shows_the_recording(recorded, tmp_path):
+    """tools/screenshot.py renders a recording in Rerun's web viewer (headless Chromium in a
+    loopback-only namespace): a full-size picture with the agents' colours in it."""
+    from matplotlib import image
+    rec_path, _ = recorded["psillakis-first-order"]
+    out = tmp_path / "viewer.png"
+    done = subprocess.run([sys.executable, str(ROOT / "tools" / "screenshot.py"), str(rec_path),
+                           "-o", str(out), "--wait", "30"], capture_output=True, text=True,
+                          timeout=300)
+    assert done.returncode == 0, done.stderr
+    pixels = (image.imread(out)[..., :3] * 255).round().astype(int)
+    assert pixels.shape[:2] == (1000, 1600)
+    colours = {tuple(int(recording.agent_colour(k)[i:i + 2], 16) for i in (1, 3, 5))
+               for k in range(4)}
+    present = {c for c in colours
+               if (np.abs(pixels - np.array(c)).sum(axis=-1) < 30).sum() > 200}
+    assert present == colours, present               # every agent's line is drawn

@@ -11,11 +11,15 @@ reach the internet even with analytics disabled. Needs Debian's `chromium` packa
 from __future__ import annotations
 
 import argparse
+import base64
+import json
 import os
+import select
 import shutil
 import socket
 import subprocess
 import sys
+import tempfile
 import time
 from pathlib import Path
 
@@ -46,6 +50,85 @@ def browser() -> str:
     raise SystemExit("screenshot: no chromium here (apt-get install chromium)")
 
 
+class DevTools:
+    """Chrome DevTools protocol over --remote-debugging-pipe (fd 3 in, fd 4 out; messages
+    are JSON ended by a NUL byte): no websocket library needed."""
+
+    def __init__(self, cmd: list[str]) -> None:
+        to_chrome_r, self._to_chrome = os.pipe()
+        self._from_chrome, from_chrome_w = os.pipe()
+        def fds() -> None:          # in the child: the pipe ends as fds 3 and 4
+            r, w = os.dup(to_chrome_r), os.dup(from_chrome_w)
+            os.dup2(r, 3)
+            os.dup2(w, 4)
+            os.set_inheritable(3, True)
+            os.set_inheritable(4, True)
+        # close_fds=False: the pipes are moved to fds 3 and 4 after Popen's own fd cleanup
+        # would run, so that cleanup must not close them.
+        self.proc = subprocess.Popen(cmd, close_fds=False, preexec_fn=fds,
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        os.close(to_chrome_r)
+        os.close(from_chrome_w)
+        self._buffer = b""
+        self._next = 0
+
+    def call(self, method: str, params: dict | None = None, session: str | None = None,
+             timeout: float = 60.0) -> dict:
+        self._next += 1
+        message = {"id": self._next, "method": method, "params": params or {}}
+        if session:
+            message["sessionId"] = session
+        os.write(self._to_chrome, json.dumps(message).encode() + b"\0")
+        deadline = time.monotonic() + timeout
+        while True:
+            while b"\0" in self._buffer:
+                raw, self._buffer = self._buffer.split(b"\0", 1)
+                reply = json.loads(raw)
+                if reply.get("id") == self._next:
+                    if "error" in reply:
+                        raise SystemExit(f"screenshot: {method}: {reply['error']}")
+                    return reply["result"]
+            left = deadline - time.monotonic()
+            if left <= 0 or not select.select([self._from_chrome], [], [], left)[0]:
+                raise SystemExit(f"screenshot: chromium did not answer {method}")
+            chunk = os.read(self._from_chrome, 1 << 20)
+            if not chunk:
+                raise SystemExit("screenshot: chromium exited")
+            self._buffer += chunk
+
+    def close(self) -> None:
+        try:
+            self.call("Browser.close", timeout=10)
+        except SystemExit:
+            pass
+        try:
+            self.proc.wait(timeout=10)
+        except subprocess.TimeoutExpired:
+            self.proc.kill()
+            self.proc.wait()
+
+
+def capture(url: str, profile: Path, args: argparse.Namespace) -> bytes:
+    """Open `url`, give the viewer `args.wait` seconds to load and draw, take the shot."""
+    tools = DevTools([browser(), "--headless=new", "--no-sandbox", "--no-first-run",
+                      "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
+                      "--ignore-gpu-blocklist", "--hide-scrollbars",
+                      f"--user-data-dir={profile}", f"--window-size={args.width},{args.height}",
+                      "--remote-debugging-pipe", "about:blank"])
+    try:
+        target = tools.call("Target.createTarget", {"url": url})["targetId"]
+        session = tools.call("Target.attachToTarget", {"targetId": target,
+                                                       "flatten": True})["sessionId"]
+        tools.call("Emulation.setDeviceMetricsOverride",
+                   {"width": args.width, "height": args.height, "deviceScaleFactor": 1,
+                    "mobile": False}, session)
+        time.sleep(args.wait)
+        shot = tools.call("Page.captureScreenshot", {"format": "png"}, session)
+        return base64.b64decode(shot["data"])
+    finally:
+        tools.close()
+
+
 def inside(args: argparse.Namespace) -> None:
     """In the private namespace: loopback up, the viewer's server, the browser."""
     subprocess.run(["ip", "link", "set", "lo", "up"], check=True)
@@ -53,24 +136,19 @@ def inside(args: argparse.Namespace) -> None:
     server = subprocess.Popen([sys.executable, "-m", "rerun", str(args.recording),
                                "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
                                str(web), "--port", str(grpc)],
-                              stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
     try:
         wait_for_port(web, 60)
         wait_for_port(grpc, 60)
         proxy = f"rerun%2Bhttp%3A%2F%2F127.0.0.1%3A{grpc}%2Fproxy"
         url = f"http://127.0.0.1:{web}/?url={proxy}&renderer=webgl"
         out = Path(args.output).resolve()
-        profile = out.parent / f".chromium-{os.getpid()}"
-        cmd = [browser(), "--headless=new", "--no-sandbox", "--no-first-run",
-               "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
-               "--ignore-gpu-blocklist", f"--user-data-dir={profile}",
-               f"--window-size={args.width},{args.height}", f"--screenshot={out}",
-               f"--timeout={int(args.wait * 1000)}", "--hide-scrollbars", url]
-        shot = subprocess.run(cmd, capture_output=True, text=True, timeout=args.wait + 120)
-        shutil.rmtree(profile, ignore_errors=True)
-        if not out.exists():
-            raise SystemExit(f"screenshot: chromium wrote nothing ({shot.returncode}):\n"
-                             f"{shot.stderr[-2000:]}")
+        profile = Path(tempfile.mkdtemp(prefix="agentd-chromium-"))
+        try:
+            png = capture(url, profile, args)
+        finally:
+            shutil.rmtree(profile, ignore_errors=True)
+        out.write_bytes(png)
         print(out)
     finally:
         server.terminate()
