@@ -11,7 +11,7 @@ from conftest import ROOT
 
 PACKAGE = ROOT / "agentd"
 PURE_STDLIB = {"__future__", "math", "cmath", "dataclasses", "typing", "itertools",
-               "functools", "collections", "array", "ast", "random", "operator", "bisect",
+               "functools", "collections", "array", "ast", "random", "operator", "bisect", "types",
                "heapq", "enum", "numbers", "fractions", "decimal", "copy", "re", "string"}
 ALLOWED = {
     "core": PURE_STDLIB | {"numpy", "agentd.core"},

@@ -2,7 +2,8 @@
 
     python tools/bench.py            # about 6-7 minutes on a 2-core machine
     python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
-    python tools/bench.py --full     # adds the paper's cases end to end, 3 repetitions each
+    python tools/bench.py --full     # more graphs at N = 16, 64; the paper's cases 3 times
+    python tools/bench.py --quick --json summary.json   # the JSON has a `targets` list
 
 Writes the tables (Markdown) and the raw results (JSON) into --out-dir (default: a new
 temporary directory, printed at the end); BENCHMARKS.md is rewritten only with
@@ -30,6 +31,7 @@ from agentd.core.generate import random_strongly_connected, ring_with_chords
 from agentd.formats import rrd
 from agentd.formats.recording import signal_paths
 from agentd.formats.topology import Limits, load, parse, to_toml, with_overrides
+from agentd.runtime.launcher import MESH_LIMIT
 
 ROOT = Path(__file__).resolve().parent.parent
 FLOOR = ROOT / "tools" / "floor.py"
@@ -55,10 +57,67 @@ def repeat(reps: int, fn: Callable[[], dict]) -> list[dict]:
 
 # --- 1. the floor ---------------------------------------------------------------------
 
-def floor(n: int, rounds: int) -> dict:
+def floor(n: int, rounds: int, *levers: str) -> dict:
+    """The floor with agentd's process configuration at this N (one Zenoh worker thread;
+    clients of one router above MESH_LIMIT), or with `levers` changed."""
+    routed = ["--hub-routed"] if n > MESH_LIMIT else []
     out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
-                          str(rounds)], capture_output=True, text=True, check=True, timeout=900)
+                          str(rounds), *routed, *levers], capture_output=True, text=True,
+                         timeout=900)
+    if out.returncode != 0:
+        return {"failed": out.stderr.strip().splitlines()[-1:] or ["no output"]}
     return json.loads(out.stdout)
+
+
+LEVERS = [("agentd's configuration (Zenoh's threads, ring channel, batched)", []),
+          ("one Zenoh worker thread for rx/acc/net (not used: see placement.py)",
+           ["--runtime", "one-worker"]),
+          ("each process pinned to one CPU (agentd: --pin-cpus)", ["--affinity"]),
+          ("publisher express (no batching)", ["--express"]),
+          ("FIFO channel instead of ring", ["--recv", "fifo"]),
+          ("receive by polling (try_recv loop)", ["--recv", "ring-poll"]),
+          ("Unix-socket links instead of loopback TCP", ["--unix"]),
+          ("clients of one router instead of a peer mesh", ["--hub-routed"]),
+          ("Zenoh low-latency transport (QoS off)", ["--lowlatency"])]
+
+
+def levers(reps: int, rounds: int) -> list[dict]:
+    """The floor at N = 4 per process configuration (issue #12's levers)."""
+    return [{"lever": name, "args": args,
+             "reps": repeat(reps, lambda a=args: floor(4, rounds if "ring-poll" not in a
+                                                       else rounds // 20, *a))}
+            for name, args in LEVERS]
+
+
+def mathematics(reps: int) -> dict:
+    """Law + plant + RK4 stage per agent-stage, in isolation (no node, no I/O), for the
+    generated regressor functions and for the closures they replaced."""
+    from agentd.core import expr
+    from agentd.core.closed_loop import build_integrator
+
+    def per_stage(closures: bool) -> float:
+        original = expr._generated
+        if closures:
+            expr._generated = lambda texts, variables: None
+        try:
+            total, count = 0.0, 0
+            for order in (1, 2):
+                topo = load(PAPER[order])
+                for a in topo.agents:
+                    nbrs = topo.graph.in_neighbours(a.id)
+                    integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt)
+                    xs, vs = [0.1 * k for k in range(len(nbrs))], [0.0] * len(nbrs)
+                    t0 = time.perf_counter()
+                    for _ in range(20000):
+                        integ.stage_output()
+                        integ.advance(xs, vs)
+                    total += time.perf_counter() - t0
+                    count += 20000
+        finally:
+            expr._generated = original
+        return 1e6 * total / count
+    return {"generated_us": [per_stage(False) for _ in range(reps)],
+            "closures_us": [per_stage(True) for _ in range(reps)]}
 
 
 # --- 2. agentd through the launcher ---------------------------------------------------
@@ -246,6 +305,10 @@ def main() -> None:
 
     log("floor")
     results["floor"] = {n: [floor(n, rounds_for[n]) for _ in range(reps)] for n in sizes}
+    log("floor per process configuration (N = 4)")
+    results["levers"] = levers(reps, 2000 if a.quick else 6000)
+    log("mathematics per agent-stage")
+    results["mathematics"] = mathematics(reps)
 
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
@@ -325,13 +388,16 @@ def main() -> None:
         log("secure mode: TLS and access control vs plain (paper case 1)")
         results["secure"] = secure_mode(tmp, reps, "5" if a.quick else "15")
 
-        if a.full:
+        if not a.quick:
             log("paper cases end to end, recorded")
             results["paper"] = []
             for order in (1, 2):
                 rec = tmp / f"paper{order}.rrd"
                 results["paper"].append({"order": order, "reps": repeat(
-                    reps, lambda o=order, r=rec: launch(PAPER[o], "--record", str(r), "--force"))})
+                    reps if a.full else 1,
+                    lambda o=order, r=rec: launch(PAPER[o], "--record", str(r), "--force"))})
+
+    results["targets"] = targets(results)
 
     results["bench_wall_s"] = time.perf_counter() - t_begin
     text = json.dumps(results, indent=1, default=str)
@@ -345,6 +411,50 @@ def main() -> None:
         write_markdown(results, ROOT / "BENCHMARKS.md")
         written.append(ROOT / "BENCHMARKS.md")
     log(f"done in {results['bench_wall_s']:.0f} s: {', '.join(map(str, written))}")
+
+
+def _median(values: list[float]) -> float | None:
+    return statistics.median(values) if values else None
+
+
+def targets(r: dict) -> list[dict]:
+    """Issue #12's targets that this run measured: {name, measured, target, met}."""
+    floor_rate = {int(n): _median([x["agent_stages_per_s"] for x in reps])
+                  for n, reps in r["floor"].items()}
+    out: list[dict] = []
+
+    def add(name: str, measured: float | None, target: float, below: bool) -> None:
+        if measured is not None:
+            out.append({"name": name, "measured": round(measured, 4),
+                        "target": f"{'<' if below else '>='} {target:g}",
+                        "met": measured < target if below else measured >= target})
+
+    def ratio(n: int, shape: str) -> float | None:
+        return _median([x["agent_stages_per_s"] / floor_rate[n] for run in r["lockstep"]
+                        if run["agents"] == n and run["shape"] == shape
+                        and run["order"] == 1 and run["coupling"] == "exact"
+                        for x in run["reps"]])
+    add("exact lockstep / floor, N = 4 (paper case 1)", ratio(4, "paper"), 0.70, False)
+    if 64 in floor_rate:
+        add("exact lockstep / floor, N = 64 (ring with chords)", ratio(64, "ring+chords"),
+            0.50, False)
+    for c in r.get("paper", []):
+        add(f"paper case {c['order']} end to end, recorded, exact [s]",
+            _median([x["wall_s"] for x in c["reps"]]), 15.0 if c["order"] == 1 else 25.0, True)
+    n64 = [x for run in r["lockstep"] if run["agents"] == 64 for x in run["reps"]]
+    if n64:
+        add("RSS per agent, N = 64 [MB]", max(x["rss_mb"] for x in n64), 50.0, True)
+        add("start-up, N = 64: launch to the last agent past its barrier [s]",
+            _median([x["startup_s"] for x in n64]), 8.0, True)
+    cpu = {lever["lever"]: _median([x["cpu_us_per_agent_stage"] for x in lever["reps"]
+                                    if "failed" not in x]) for lever in r["levers"]}
+    best = min((v for v in cpu.values() if v), default=None)
+    if best and cpu[LEVERS[0][0]]:
+        add("floor CPU per agent-stage: agentd's configuration / the best lever measured "
+            "(agentd uses the best: within 5 %)", cpu[LEVERS[0][0]] / best, 1.05, True)
+    add("mathematics per agent-stage (law + plant + RK4 stage) [us]",
+        _median(r["mathematics"]["generated_us"]), 9.0, True)
+    return out
 
 
 def _cpus() -> int:
@@ -469,6 +579,32 @@ def write_markdown(r: dict, path: Path) -> None:
                 f"{stats([x['cpu_us_per_agent_stage'] for x in plain])['median']:.0f} / "
                 f"{stats([x['cpu_us_per_agent_stage'] for x in secure])['median']:.0f} | "
                 f"{same} |")
+
+    lines += ["", "## 8. The floor per process configuration (N = 4, issue #12's levers)", "",
+              "One change at a time from agentd's configuration; CPU counts every thread of "
+              "the ring's processes.", "",
+              "| configuration | agent-stages/s | CPU us per agent-stage | failed runs |",
+              "|---|---|---|---|"]
+    for lever in r["levers"]:
+        ok = [x for x in lever["reps"] if "failed" not in x]
+        failed = len(lever["reps"]) - len(ok)
+        if ok:
+            lines.append(f"| {lever['lever']} | "
+                         f"{fmt(stats([x['agent_stages_per_s'] for x in ok]))} | "
+                         f"{fmt(stats([x['cpu_us_per_agent_stage'] for x in ok]))} | "
+                         f"{failed} |")
+        else:
+            lines.append(f"| {lever['lever']} | | | {failed} |")
+    m = r["mathematics"]
+    lines += ["", "## 9. The mathematics per agent-stage (law + plant + RK4 stage, isolated)",
+              "", "| regressors | us per agent-stage (both paper cases) |", "|---|---|",
+              f"| generated functions (agentd) | {fmt(stats(m['generated_us']))} |",
+              f"| closures (before) | {fmt(stats(m['closures_us']))} |"]
+    lines += ["", "## Targets (issue #12), this run", "",
+              "| target | measured | wanted | met |", "|---|---|---|---|"]
+    for t in r["targets"]:
+        lines.append(f"| {t['name']} | {t['measured']:g} | {t['target']} | "
+                     f"{'yes' if t['met'] else 'NO'} |")
 
     if "paper" in r:
         lines += ["", "## 5. The paper's cases end to end (launcher, exact, recorded)", "",

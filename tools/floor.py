@@ -2,7 +2,8 @@
 lockstep (no mathematics, no recording), with agentd's session settings.
 
     python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|ring|ring-poll|queue|asyncio]
-        [--express | --no-express] [--lowlatency] [--runtime RON] [--affinity] [--unix]
+        [--express | --no-express] [--lowlatency] [--runtime RON|default] [--affinity]
+        [--unix] [--hub-routed]
 
 Process i listens to process i-1 only. In every round each process publishes {r, x} and waits
 for its neighbour's message of the same round. Prints one JSON line: agent-stage exchanges
@@ -33,6 +34,7 @@ import msgpack
 import zenoh
 
 from agentd.runtime.launcher import free_loopback_endpoint
+from agentd.runtime.placement import ONE_WORKER
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 
@@ -59,6 +61,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
         os.sched_setaffinity(0, {cpus[i % len(cpus)]})
     listen = (f"unixsock-stream/{opts.unix}/m{i}.sock",) if opts.unix else ()
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
+                                          mode="client" if opts.hub_routed else "peer",
                                           tuning=tuning(opts)))
     pub = session.declare_publisher(f"floor/{run}/{i}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
@@ -130,17 +133,24 @@ def tuning(opts: argparse.Namespace) -> str | None:
                        "transport/unicast/qos/enabled": False})
 
 
-def ring(n: int, rounds: int, recv: str, opts: argparse.Namespace) -> dict:
-    """Run the floor once; figures over all members."""
+def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | None = None
+         ) -> dict:
+    """Run the floor once; figures over all members (opts: the command line's levers)."""
+    opts = opts or parser().parse_args([])
     run = f"{time.time_ns()}"
     private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.unix else None
     endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
-    hub = open_session(NetworkOptions(listen=(endpoint,), tuning=tuning(opts)))
+    hub = open_session(NetworkOptions(listen=(endpoint,), tuning=tuning(opts),
+                                      **({"mode": "router", "gossip": False}
+                                         if opts.hub_routed else {})))
     flags = [*(["--express"] if opts.express else ["--no-express"]),
              *(["--lowlatency"] if opts.lowlatency else []),
              *(["--affinity"] if opts.affinity else []),
-             *(["--unix-dir", private] if private else [])]
-    env = {**os.environ, **({"ZENOH_RUNTIME": opts.runtime} if opts.runtime else {})}
+             *(["--unix-dir", private] if private else []),
+             *(["--hub-routed"] if opts.hub_routed else [])]
+    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
+    if opts.runtime:
+        env["ZENOH_RUNTIME"] = ONE_WORKER if opts.runtime == "one-worker" else opts.runtime
     try:
         procs = [subprocess.Popen(
             [sys.executable, __file__, "--member", str(i), "--agents", str(n), "--rounds",
@@ -154,29 +164,38 @@ def ring(n: int, rounds: int, recv: str, opts: argparse.Namespace) -> dict:
     wall = max(r["wall_s"] for r in results)
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
-            "runtime": opts.runtime, "affinity": opts.affinity, "unix": opts.unix,
+            "runtime": opts.runtime or "zenoh", "affinity": opts.affinity,
+            "unix": bool(opts.unix), "hub_routed": opts.hub_routed,
             "agents": n, "rounds": rounds, "wall_s": wall,
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
             "rss_mb": max(r["rss_mb"] for r in results)}
 
 
-def main() -> None:
+def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--rounds", type=int, default=20000)
     p.add_argument("--recv", choices=["fifo", "ring", "ring-poll", "queue", "asyncio"],
                    default="ring")
-    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=True)
+    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
+                   help="express publisher (agentd's stage publisher is not)")
     p.add_argument("--lowlatency", action="store_true")
-    p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON)")
+    p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON, or 'one-worker'; "
+                   "without: Zenoh's own threads, as agentd)")
+    p.add_argument("--hub-routed", action="store_true",
+                   help="members are clients of one router (agentd above MESH_LIMIT)")
     p.add_argument("--affinity", action="store_true")
     p.add_argument("--unix", action="store_true")
     p.add_argument("--unix-dir", help=argparse.SUPPRESS)
     p.add_argument("--member", type=int, help=argparse.SUPPRESS)
     p.add_argument("--run", help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
-    a = p.parse_args()
+    return p
+
+
+def main() -> None:
+    a = parser().parse_args()
     if a.member is not None:
         a.unix = a.unix_dir
         print(json.dumps(member(a.run, a.member, a.agents, a.rounds, a.connect, a.recv, a)))

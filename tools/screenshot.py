@@ -16,6 +16,7 @@ import json
 import os
 import select
 import shutil
+import signal
 import socket
 import subprocess
 import sys
@@ -66,7 +67,8 @@ class DevTools:
         # close_fds=False: the pipes are moved to fds 3 and 4 after Popen's own fd cleanup
         # would run, so that cleanup must not close them.
         self.proc = subprocess.Popen(cmd, close_fds=False, preexec_fn=fds,
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)     # `python -m rerun` starts a child
         os.close(to_chrome_r)
         os.close(from_chrome_w)
         self._buffer = b""
@@ -136,7 +138,8 @@ def inside(args: argparse.Namespace) -> None:
     server = subprocess.Popen([sys.executable, "-m", "rerun", str(args.recording),
                                "--serve-web", "--bind", "127.0.0.1", "--web-viewer-port",
                                str(web), "--port", str(grpc)],
-                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+                              stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
+                              start_new_session=True)     # `python -m rerun` starts a child
     try:
         wait_for_port(web, 60)
         wait_for_port(grpc, 60)
@@ -151,11 +154,12 @@ def inside(args: argparse.Namespace) -> None:
         out.write_bytes(png)
         print(out)
     finally:
-        server.terminate()
+        os.killpg(server.pid, signal.SIGTERM)          # the wrapper and the viewer's server
         try:
             server.wait(timeout=10)
         except subprocess.TimeoutExpired:
-            server.kill()
+            os.killpg(server.pid, signal.SIGKILL)
+            server.wait()
 
 
 def main() -> None:

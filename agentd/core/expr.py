@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import ast
 import math
+import types
 from collections.abc import Callable, Sequence
 
 MAX_LENGTH = 1000
@@ -197,6 +198,7 @@ def _generated(texts: Sequence[str], variables: Sequence[str]
                        "exec")
     except (SyntaxError, RecursionError, MemoryError):
         return None              # nested beyond the compiler's limits: keep the closures
-    namespace: dict[str, object] = {"__builtins__": {}, **names}
-    exec(code, namespace)        # agentd's own source, built from checked nodes only
-    return namespace["phi"]  # type: ignore[return-value]
+    # The function object is made from the compiled body directly: nothing is executed,
+    # and its only globals are agentd's own helpers and constants (no builtins).
+    body_code = next(c for c in code.co_consts if isinstance(c, types.CodeType))
+    return types.FunctionType(body_code, {"__builtins__": {}, **names}, "phi")

@@ -7,7 +7,8 @@ stops all of them when one fails or on Ctrl-C, and prints the summary. Children 
 lines on stdout; their stderr is shown prefixed.
 
 Single machine (default): children are peers that find each other through the hub by
-gossip and exchange directly. LAN (any of --listen, --connect, --multicast, --zenoh-config):
+gossip and exchange directly; above MESH_LIMIT processes they are clients of the hub
+router instead. LAN (any of --listen, --connect, --multicast, --zenoh-config):
 the hub is a Zenoh router that also listens/connects/scouts as asked, and the children are
 Zenoh clients of their local hub, so hosts are joined by hub-to-hub links only.
 """
@@ -47,6 +48,11 @@ NOT_RESTARTED = (2, 3, 5)
 HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
+# Above this many local processes the children are clients of the hub (a Zenoh router)
+# instead of a full mesh of peers (n - 1 links each). Measured on 2 cores (ring with chords,
+# exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
+# instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
+MESH_LIMIT = 16
 
 
 def new_run_id() -> str:
@@ -251,7 +257,7 @@ class Launcher:
             local = f"unixsock-stream/{self._private_dir}/hub.sock"
             hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
             self.child_net = NetworkOptions(connect=(local,), mode="client")
-        elif self.net.is_lan:
+        elif self.net.is_lan or self._process_count() > MESH_LIMIT:
             local = free_loopback_endpoint()
             hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
             self.child_net = NetworkOptions(connect=(local,), mode="client")
@@ -304,6 +310,9 @@ class Launcher:
         if sys.stderr.isatty() and not self.opts.quiet:
             print(file=sys.stderr)
         return self._report(time.perf_counter() - self.t0)
+
+    def _process_count(self) -> int:
+        return len(self._local_agents()) + (1 if self.opts.record else 0)
 
     def _remove_private_dir(self) -> None:
         if self._private_dir:

@@ -1,31 +1,35 @@
-"""How the launcher places its children on this machine: Zenoh's runtime threads, and
-optionally a CPU each. Measured with tools/floor.py and tools/bench.py (BENCHMARKS.md, "The
-floor per process configuration"): on 2 cores, one Zenoh worker thread per process with
-rx/acc/net handed over to it raises both the floor's and agentd's rate by ~20-30 % and
-lowers their CPU per agent-stage; pinning each process to one CPU helps the floor but slows
-agentd (whose processes have more threads), so it is opt-in (`--pin-cpus`).
+"""How the launcher places its children on this machine: optionally one CPU each
+(`--pin-cpus`, round robin). Zenoh's runtime threads stay Zenoh's own unless the user sets
+ZENOH_RUNTIME (passed through to the children).
 
-A user's own ZENOH_RUNTIME wins; AGENTD_PIN_CPUS=0 disables pinning even when asked for.
+Measured with tools/floor.py and tools/bench.py (BENCHMARKS.md, section 8) on 2 cores:
+- Handing Zenoh's rx/acc/net work to one app worker thread (ONE_WORKER below) raised
+  agentd's lockstep rate by ~30 % on paper case 1, but it is not used: a peer that stops
+  reading (an observer under SIGSTOP, tests/test_failures.py) then blocks that one thread,
+  the process stops sending keep-alives, and its neighbours drop it after the lease (2 of 5
+  runs failed; 0 of 3 with Zenoh's default threads). Robustness first.
+- Pinning each process to one CPU helps the floor but slows agentd (whose processes have
+  more threads), so it is opt-in.
+AGENTD_PIN_CPUS=0 disables pinning even when asked for.
 """
 
 from __future__ import annotations
 
 import os
 
-RUNTIME_ENV = "ZENOH_RUNTIME"
 CPU_ENV = "AGENTD_CPU"                 # the CPU a child pins itself to, set by the launcher
 PIN_ENV = "AGENTD_PIN_CPUS"
+# Measured, not used (see above): one Zenoh worker thread doing rx, acc and net.
 ONE_WORKER = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
-              "app: (worker_threads: 1), tx: (worker_threads: 1))")
+              "app: (worker_threads: 1))")
 
 
 def child_environment(index: int, pin: bool) -> dict[str, str]:
     """Environment entries for the launcher's `index`-th child."""
-    env = {RUNTIME_ENV: os.environ.get(RUNTIME_ENV, ONE_WORKER)}
     cpus = sorted(os.sched_getaffinity(0))
     if pin and len(cpus) > 1 and os.environ.get(PIN_ENV, "1") != "0":
-        env[CPU_ENV] = str(cpus[index % len(cpus)])
-    return env
+        return {CPU_ENV: str(cpus[index % len(cpus)])}
+    return {}
 
 
 def pin_self() -> None:
