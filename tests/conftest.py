@@ -100,3 +100,16 @@ def assert_every_step_recorded(recording, topo) -> None:
     for agent in topo.agents:
         for entity in signal_paths(topo, agent.id):
             assert np.array_equal(recording.steps(entity), steps), entity
+
+
+def two_hosts(listen: str) -> str:
+    """A [hosts] table for the paper's 4 agents: alpha (1, 2, records, listens) and beta."""
+    return f"""
+[hosts.alpha]
+agents = ["1", "2"]
+record = true
+listen = "{listen}"
+
+[hosts.beta]
+agents = ["3", "4"]
+"""

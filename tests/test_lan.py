@@ -19,7 +19,7 @@ from agentd.core.reference import simulate
 from agentd.formats import rrd
 from agentd.formats.topology import load, with_overrides
 
-from conftest import FIRST, ROOT, SECOND, assert_every_step_recorded
+from conftest import FIRST, ROOT, SECOND, assert_every_step_recorded, two_hosts
 
 pytestmark = pytest.mark.process
 # Plain-TCP LAN runs need --insecure (secure by default on a LAN); the secure runs are below.
@@ -341,15 +341,7 @@ def test_secure_hosts_refuse_strangers_and_deny_impersonation(lan, tmp_path):
     t_end = "5"
     listen = f"tls/{net.addresses[0]}:7447"
     path = tmp_path / "two-hosts.toml"
-    path.write_text(FIRST.read_text() + f"""
-[hosts.alpha]
-agents = ["1", "2"]
-record = true
-listen = "{listen}"
-
-[hosts.beta]
-agents = ["3", "4"]
-""")
+    path.write_text(FIRST.read_text() + two_hosts(listen))
     topo = with_overrides(load(path), t_end=float(t_end))
     kd = tmp_path / "keys"
     keys.init(str(kd))

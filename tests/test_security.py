@@ -24,18 +24,10 @@ from agentd.runtime import keys
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-from conftest import FIRST, ROOT, agentd, shipped
+from conftest import FIRST, ROOT, agentd, shipped, two_hosts
 
 ROGUE = ROOT / "tests" / "rogue_host.py"
-TWO_HOSTS = """
-[hosts.alpha]
-agents = ["1", "2"]
-record = true
-listen = "tls/127.0.0.1:7447"
-
-[hosts.beta]
-agents = ["3", "4"]
-"""
+TWO_HOSTS = two_hosts("tls/127.0.0.1:7447")
 
 
 def two_host_topology(tmp_path: Path, extra: str = TWO_HOSTS) -> Path:
