@@ -2,6 +2,7 @@
 
 import subprocess
 import sys
+import time
 
 import pytest
 
@@ -19,6 +20,19 @@ def test_floor_ring_exchanges_in_lockstep():
     result = floor.ring(3, 300)
     assert result["agents"] == 3 and result["rounds"] == 300
     assert result["agent_stages_per_s"] > 0 and result["cpu_us_per_agent_stage"] > 0
+
+
+def test_a_floor_ring_that_does_not_finish_is_reported_not_waited_for():
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        import floor
+    finally:
+        sys.path.pop(0)
+    opts = floor.parser().parse_args(["--timeout", "0.01"])
+    t0 = time.monotonic()
+    with pytest.raises(SystemExit, match="did not finish in time"):
+        floor.ring(3, 300, opts=opts)
+    assert time.monotonic() - t0 < 30
 
 
 def test_bench_help():

@@ -61,9 +61,12 @@ def floor(n: int, rounds: int, *levers: str) -> dict:
     """The floor with agentd's process configuration at this N (one Zenoh worker thread;
     clients of one router above MESH_LIMIT), or with `levers` changed."""
     routed = ["--hub-routed"] if n > MESH_LIMIT else []
-    out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
-                          str(rounds), *routed, *levers], capture_output=True, text=True,
-                         timeout=900)
+    try:
+        out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
+                              str(rounds), "--timeout", "240", *routed, *levers],
+                             capture_output=True, text=True, timeout=300)
+    except subprocess.TimeoutExpired:
+        return {"failed": ["floor.py did not return within 300 s"]}
     if out.returncode != 0:
         return {"failed": out.stderr.strip().splitlines()[-1:] or ["no output"]}
     return json.loads(out.stdout)

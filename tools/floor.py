@@ -151,13 +151,18 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     if opts.runtime:
         env["ZENOH_RUNTIME"] = ONE_WORKER if opts.runtime == "one-worker" else opts.runtime
+    procs: list[subprocess.Popen] = []
     try:
-        procs = [subprocess.Popen(
+        procs += [subprocess.Popen(
             [sys.executable, __file__, "--member", str(i), "--agents", str(n), "--rounds",
              str(rounds), "--run", run, "--connect", endpoint, "--recv", recv, *flags],
             stdout=subprocess.PIPE, text=True, env=env) for i in range(n)]
-        results = [json.loads(p.communicate(timeout=600)[0]) for p in procs]
+        results = _collect(procs, time.monotonic() + opts.timeout)
     finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
         hub.close()
         if private:
             shutil.rmtree(private, ignore_errors=True)
@@ -170,6 +175,23 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
             "rss_mb": max(r["rss_mb"] for r in results)}
+
+
+def _collect(procs: list[subprocess.Popen], deadline: float) -> list[dict]:
+    """Every member's result line, or SystemExit naming what went wrong (a ring that lost
+    a member or wedged must not hang the harness)."""
+    results = []
+    for i, p in enumerate(procs):
+        try:
+            out = p.communicate(timeout=max(0.1, deadline - time.monotonic()))[0]
+        except subprocess.TimeoutExpired:
+            raise SystemExit(f"floor: member {i} did not finish in time (the ring wedged)")\
+                from None
+        try:
+            results.append(json.loads(out))
+        except ValueError:
+            raise SystemExit(f"floor: member {i} failed (exit {p.returncode})") from None
+    return results
 
 
 def parser() -> argparse.ArgumentParser:
@@ -188,6 +210,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--affinity", action="store_true")
     p.add_argument("--unix", action="store_true")
     p.add_argument("--unix-dir", help=argparse.SUPPRESS)
+    p.add_argument("--timeout", type=float, default=300.0,
+                   help="seconds the whole ring may take (default 300)")
     p.add_argument("--member", type=int, help=argparse.SUPPRESS)
     p.add_argument("--run", help=argparse.SUPPRESS)
     p.add_argument("--connect", help=argparse.SUPPRESS)
