@@ -52,7 +52,7 @@ def write_topology(tmp_path: Path):
 
 def agentd(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess:
     """Run the real command line, as a user would."""
-    env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}
     return subprocess.run([sys.executable, "-m", "agentd", *map(str, args)],
                           capture_output=True, text=True, timeout=timeout, env=env, **kw)
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -163,6 +164,12 @@ def running(pids: list[int]) -> list[int]:
     return out
 
 
+def progress_step(err_path: Path) -> int:
+    """The newest step in the launcher's progress lines ("step N/M ...")."""
+    steps = re.findall(r"step (\d+)/", err_path.read_text())
+    return int(steps[-1]) if steps else -1
+
+
 def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
     rec = tmp_path / "orphan.rrd"
     run_id = f"orphan-{os.getpid()}"
@@ -176,7 +183,11 @@ def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
         time.sleep(0.1)
     kids = children_with(proc.pid, run_id)
     assert len(kids) == 5
-    time.sleep(1.0)
+    # Kill once the agents are past a few telemetry batches (the launcher's progress lines),
+    # not after a fixed sleep: start-up time differs from machine to machine.
+    while progress_step(err_path) < 300 and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert progress_step(err_path) >= 300, err_path.read_text()
     proc.kill()
     proc.wait()
     t0 = time.monotonic()
@@ -251,11 +262,13 @@ def test_a_second_run_with_the_same_run_id_is_refused(tmp_path):
                               run_id, "--listen", endpoint, "--quiet", "--t-end", "30"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
-        deadline = time.monotonic() + 60
-        while not children_with(first.pid, "--id\x004"):
-            assert time.monotonic() < deadline
-            time.sleep(0.1)
-        time.sleep(1.0)
+        # The first run's agents are present on the network (not: their processes exist).
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        try:
+            for a in ("1", "2", "3", "4"):
+                wait_until_alive(session, wire.alive_key(run_id, a))
+        finally:
+            session.close()
         second = agentd("launch", FIRST, "--run-id", run_id, "--connect", endpoint,
                         "--quiet", timeout=60)
         assert second.returncode == 2, second.stderr

@@ -248,7 +248,9 @@ def test_launch_refuses_insecure_or_inconsistent_options(args, needle, keydir, t
 
 def test_a_secure_run_on_one_host_is_bit_identical(keydir, tmp_path):
     """No [hosts] table: --keys --host runs everything here over the hub's Unix socket,
-    under the access control; same result as the centralised solver, fully recorded."""
+    under the access control; same result as the centralised solver, fully recorded. The
+    private directory of a launcher that was SIGKILLed earlier is removed, a live
+    launcher's is kept, and this launcher leaves none behind."""
     from agentd.core.reference import simulate
     from agentd.formats import rrd
     from agentd.formats.topology import with_overrides
@@ -257,10 +259,18 @@ def test_a_secure_run_on_one_host_is_bit_identical(keydir, tmp_path):
     topo = with_overrides(load(FIRST), t_end=1.0)
     rec = tmp_path / "secure.rrd"
     out = tmp_path / "secure.json"
+    tmp = tmp_path / "tmp"
+    gone = subprocess.Popen(["true"])             # a launcher pid that no longer exists
+    gone.wait()
+    stale = tmp / f"agentd-{gone.pid}-k1lled00"
+    live = tmp / f"agentd-{os.getpid()}-running0"
+    for d in (stale, live):
+        d.mkdir(parents=True, mode=0o700)
     result = agentd("launch", str(FIRST), "--t-end", "1", "--keys", str(keydir), "--host",
                     "alpha", "--record", str(rec), "--json", str(out), "--quiet",
-                    cwd=tmp_path, timeout=120)
+                    cwd=tmp_path, timeout=120, env={"TMPDIR": str(tmp)})
     assert result.returncode == 1, result.stderr          # 1 s: consensus not reached yet
+    assert sorted(p.name for p in tmp.iterdir()) == [live.name]
     data = json.loads(out.read_text())
     reference = simulate(topo)
     for a in topo.agents:
@@ -344,6 +354,9 @@ def test_another_local_user_cannot_join_a_secure_run(keydir, tmp_path):
             time.sleep(0.05)
         assert sock is not None, "no hub socket"
         assert stat.S_IMODE(os.stat(sock.parent).st_mode) == 0o700
+        while len(processes("agentd", parent=proc.pid)) < 4:  # every agent has started
+            assert time.monotonic() < deadline and proc.poll() is None
+            time.sleep(0.05)
         time.sleep(1.0)                                   # the run is under way
         tree = [proc.pid, *processes("agentd", parent=proc.pid)]
         assert _tcp_listeners(tree) == []                 # nothing to reach over TCP

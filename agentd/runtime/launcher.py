@@ -18,6 +18,7 @@ from __future__ import annotations
 import asyncio
 import json
 import os
+import re
 import secrets
 import shutil
 import signal
@@ -35,6 +36,7 @@ from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
 from agentd.runtime.placement import child_environment
+from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
@@ -53,6 +55,7 @@ EXIT_BAD_INPUT = 2
 # exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
 # instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
 MESH_LIMIT = 16
+PRIVATE_DIR_PREFIX = "agentd-"   # secure mode: <tmp>/agentd-<launcher pid>-<random>/hub.sock
 
 
 def new_run_id() -> str:
@@ -238,33 +241,15 @@ class Launcher:
 
         await asyncio.gather(*(stop(c) for c in alive))
 
-    def _interrupt(self) -> None:
+    def interrupt(self) -> None:
         if not self.interrupted:
             self.interrupted = True
             self._say("\nlauncher: interrupted; stopping every process")
         self._stop.set()
 
     async def run(self) -> int:
-        loop = asyncio.get_running_loop()
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, self._interrupt)
         self.t0 = time.perf_counter()
-        if self.net.tls:
-            # Secure mode: the hub is a router speaking mutual TLS to other hosts under its
-            # access control; local children reach it over a Unix socket in a directory
-            # only this user can enter (mkdtemp: 0700).
-            self._private_dir = tempfile.mkdtemp(prefix="agentd-")
-            local = f"unixsock-stream/{self._private_dir}/hub.sock"
-            hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
-            self.child_net = NetworkOptions(connect=(local,), mode="client")
-        elif self.net.is_lan or self._process_count() > MESH_LIMIT:
-            local = free_loopback_endpoint()
-            hub_net = replace(self.net, mode="router", gossip=False, extra_listen=(local,))
-            self.child_net = NetworkOptions(connect=(local,), mode="client")
-        else:
-            local = free_loopback_endpoint()
-            hub_net = NetworkOptions(listen=(local,))
-            self.child_net = NetworkOptions(connect=(local,))
+        hub_net, self.child_net = self._hub_and_children()
         try:
             hub = open_session(hub_net)
         except Exception as exc:        # zenoh.ZError: e.g. an endpoint that cannot be bound
@@ -310,6 +295,23 @@ class Launcher:
         if sys.stderr.isatty() and not self.opts.quiet:
             print(file=sys.stderr)
         return self._report(time.perf_counter() - self.t0)
+
+    def _hub_and_children(self) -> tuple[NetworkOptions, NetworkOptions]:
+        """The hub's network options and its local children's. Secure mode: the hub is a
+        router speaking mutual TLS to other hosts under its access control, and local
+        children reach it over a Unix socket in a directory only this user can enter
+        (mkdtemp: 0700). On a LAN or above MESH_LIMIT processes the children are clients of
+        the hub as a router; otherwise they are peers that meet at the hub's endpoint."""
+        if self.net.tls:
+            remove_stale_private_dirs(tempfile.gettempdir())
+            self._private_dir = tempfile.mkdtemp(prefix=f"{PRIVATE_DIR_PREFIX}{os.getpid()}-")
+            local = f"unixsock-stream/{self._private_dir}/hub.sock"
+        else:
+            local = free_loopback_endpoint()
+        if self.net.tls or self.net.is_lan or self._process_count() > MESH_LIMIT:
+            return (replace(self.net, mode="router", gossip=False, extra_listen=(local,)),
+                    NetworkOptions(connect=(local,), mode="client"))
+        return NetworkOptions(listen=(local,)), NetworkOptions(connect=(local,))
 
     def _process_count(self) -> int:
         return len(self._local_agents()) + (1 if self.opts.record else 0)
@@ -455,6 +457,32 @@ async def lines(stream: asyncio.StreamReader):
         yield pending[:MAX_LINE]
 
 
+def remove_stale_private_dirs(root: str) -> list[str]:
+    """Remove the private directories of secure launchers of this user that are gone (a
+    SIGKILLed launcher cannot clean up after itself); returns what was removed."""
+    removed = []
+    with os.scandir(root) as entries:
+        for entry in entries:
+            match = re.fullmatch(rf"{PRIVATE_DIR_PREFIX}(\d+)-\w+", entry.name)
+            if (match is None or not entry.is_dir(follow_symlinks=False)
+                    or entry.stat(follow_symlinks=False).st_uid != os.getuid()
+                    or _process_exists(int(match[1]))):
+                continue
+            shutil.rmtree(entry.path, ignore_errors=True)
+            removed.append(entry.path)
+    return removed
+
+
+def _process_exists(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:          # another user's process
+        return True
+    return True
+
+
 def _ended(code: int) -> str:
     return f"was killed by signal {-code}" if code < 0 else f"exited with code {code}"
 
@@ -467,4 +495,11 @@ def _signal_group(pid: int, sig: int) -> None:
 
 
 def main(topo: Topology, opts: LaunchOptions, net: NetworkOptions) -> int:
-    return asyncio.run(Launcher(topo, opts, net).run())
+    signals = SignalBridge((signal.SIGINT, signal.SIGTERM))
+
+    async def run() -> int:
+        launcher = Launcher(topo, opts, net)
+        with signals.attached(asyncio.get_running_loop(), lambda _signum: launcher.interrupt()):
+            return await launcher.run()
+
+    return asyncio.run(run())

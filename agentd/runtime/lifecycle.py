@@ -18,6 +18,7 @@ import threading
 from collections.abc import Awaitable, Callable
 
 from agentd.runtime.placement import pin_self
+from agentd.runtime.signals import SignalBridge
 
 EXIT_SIGNAL = 130
 PARENT_ENV = "AGENTD_PARENT_PID"   # set by the launcher for its children
@@ -65,31 +66,31 @@ def watch_parent() -> bool:
 
 def run_process(main: Callable[[], Awaitable[int]], stopped: str) -> int:
     """Run `main()` in a new event loop. SIGINT/SIGTERM or the parent's death cancel it;
-    then print `stopped` (unless the parent is gone) and give exit code 130."""
+    then print `stopped` (unless the parent is gone) and give exit code 130. A signal after
+    `main()` has returned changes nothing (see signals.py)."""
 
     pin_self()
+    signals = SignalBridge((signal.SIGINT, signal.SIGTERM, PARENT_DEATH_SIGNAL))
 
     async def runner() -> int:
         task = asyncio.current_task()
-        loop = asyncio.get_running_loop()
         orphaned = []
 
-        def parent_died() -> None:
-            orphaned.append(True)
-            _silence_output()
+        def on_signal(signum: int) -> None:
+            if signum == PARENT_DEATH_SIGNAL and not orphaned:
+                orphaned.append(True)
+                _silence_output()
             task.cancel()
 
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.add_signal_handler(sig, task.cancel)
-        loop.add_signal_handler(PARENT_DEATH_SIGNAL, parent_died)
-        if not watch_parent():
-            parent_died()
-        try:
-            return await main()
-        except asyncio.CancelledError:
-            if not orphaned:
-                say(stopped)
-            return EXIT_SIGNAL
+        with signals.attached(asyncio.get_running_loop(), on_signal):
+            if not watch_parent():
+                on_signal(PARENT_DEATH_SIGNAL)
+            try:
+                return await main()
+            except asyncio.CancelledError:
+                if not orphaned:
+                    say(stopped)
+                return EXIT_SIGNAL
 
     return asyncio.run(runner())
 
