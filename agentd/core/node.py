@@ -65,12 +65,12 @@ class AgentNode:
         self.dropped = 0
         self.drop_reasons = dict.fromkeys(DROP_REASONS, 0)
         self._sent = -1                    # last tag whose own value was handed out
-        self._inbox: dict[str, dict[int, tuple[float, float]]] = {j: {} for j in
-                                                                  self.neighbours}
+        self._inbox: dict[str, dict[int, StageValue]] = {j: {} for j in self.neighbours}
         self._held: tuple[list[float], list[float]] = ([], [])
         # The values used, per neighbour, as a ring indexed by tag (to recognise replays).
-        self._used: dict[str, list[tuple[int, float, float] | None]] = {
+        self._used: dict[str, list[StageValue | None]] = {
             j: [None] * self.window_size for j in self.neighbours}
+        self._lanes = self._lanes_of()
         self.conflict: Conflict | None = None
         self._window: list[StageValue | None] = [None] * self.window_size
         self._batch_first = 0              # sample index where the current batch starts
@@ -103,19 +103,18 @@ class AgentNode:
         if slot is None:
             return self._drop("unknown sender")
         tag = value.step * STAGES + value.stage
-        pair = (value.x, value.v)
         if tag < self.tag:
             used = self._used[sender][tag % self.window_size]
-            if used is not None and used[0] == tag and used[1:] != pair:
+            if used is not None and used[:2] == value[:2] and used != value:
                 return self._conflict(sender, value)
             return self._drop("stale tag")
         if tag > self.tag + self.max_lead:
             return self._drop("tag too far ahead")
         if tag in slot:
-            if slot[tag] != pair:
+            if slot[tag] != value:
                 return self._conflict(sender, value)
             return self._drop("duplicate tag")
-        slot[tag] = pair
+        slot[tag] = value                  # kept as received: no copy on the hot path
         return None
 
     def _conflict(self, sender: str, value: StageValue) -> str:
@@ -144,10 +143,14 @@ class AgentNode:
         tag = self.tag
         if tag > self.final or (tag != self.final and not self._mask[tag % STAGES]):
             return None
-        for j in self.neighbours:
-            if tag not in self._inbox[j]:
+        for j, inbox, _ in self._lanes:
+            if tag not in inbox:
                 return j
         return None
+
+    def _lanes_of(self) -> tuple[tuple[str, dict, list], ...]:
+        """(neighbour, its inbox, its ring of used values), in neighbour order."""
+        return tuple((j, self._inbox[j], self._used[j]) for j in self.neighbours)
 
     def advance(self) -> None:
         """Evaluate the current point (every needed value is in) and move to the next."""
@@ -157,12 +160,10 @@ class AgentNode:
                 raise RuntimeError("advance() before the own stage value was handed out")
             xs, vs = [], []
             slot = tag % self.window_size
-            inbox, used = self._inbox, self._used
-            for j in self.neighbours:
-                x, v = inbox[j].pop(tag)
-                used[j][slot] = (tag, x, v)
-                xs.append(x)
-                vs.append(v)
+            for _, inbox, used in self._lanes:
+                value = used[slot] = inbox.pop(tag)
+                xs.append(value.x)
+                vs.append(value.v)
             self._held = (xs, vs)
         integ = self.integrator
         last = tag == self.final
@@ -222,10 +223,11 @@ class AgentNode:
         return {
             "version": SNAPSHOT_VERSION, "id": self.id, "tag": self.tag, "sent": self._sent,
             "integrator": self.integrator.snapshot(),
-            "inbox": {j: [[t, x, v] for t, (x, v) in sorted(slot.items())]
+            "inbox": {j: [[t, value.x, value.v] for t, value in sorted(slot.items())]
                       for j, slot in self._inbox.items()},
             "held": [list(self._held[0]), list(self._held[1])],
-            "used": {j: self._recent(ring) for j, ring in self._used.items()},
+            "used": {j: [[tag_of(e.step, e.stage), e.x, e.v] for e in self._recent(ring)]
+                     for j, ring in self._used.items()},
             "window": self._recent(self._window),
             "log": {k: list(c) for k, c in log.columns.items()},
             "log_theta_hat": list(log.theta_hat),
@@ -238,7 +240,7 @@ class AgentNode:
         size, out = self.window_size, []
         for tag in range(max(0, self.tag - self.snapshot_span), self.tag + 1):
             e = ring[tag % size]
-            if e is not None and (e[0] if len(e) == 3 else e[0] * STAGES + e[1]) == tag:
+            if e is not None and e.step * STAGES + e.stage == tag:
                 out.append(e)
         return out
 
@@ -248,14 +250,14 @@ class AgentNode:
                              f"{SNAPSHOT_VERSION})")
         self.tag, self._sent = snap["tag"], snap["sent"]
         self.integrator.restore(snap["integrator"])
-        self._inbox = {j: {t: (x, v) for t, x, v in snap["inbox"][j]} for j in
-                       self.neighbours}
+        self._inbox = {j: {t: StageValue(*divmod(t, STAGES), x, v)
+                           for t, x, v in snap["inbox"][j]} for j in self.neighbours}
         self._held = (list(snap["held"][0]), list(snap["held"][1]))
         size = self.window_size
         self._used = {j: [None] * size for j in self.neighbours}
         for j in self.neighbours:
             for tag, x, v in snap["used"][j]:
-                self._used[j][tag % size] = (tag, x, v)
+                self._used[j][tag % size] = StageValue(*divmod(tag, STAGES), x, v)
         self._window = [None] * size
         for step, stage, x, v in snap["window"]:
             self._window[(step * STAGES + stage) % size] = StageValue(step, stage, x, v)
@@ -268,6 +270,7 @@ class AgentNode:
         self.dropped = snap["dropped"]
         self.drop_reasons = {**dict.fromkeys(DROP_REASONS, 0), **snap["drop_reasons"]}
         self._batches = []
+        self._lanes = self._lanes_of()
 
 
 def build_node(topo: Topology, agent_id: str) -> AgentNode:
