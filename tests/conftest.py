@@ -57,10 +57,11 @@ def agentd(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProces
                           capture_output=True, text=True, timeout=timeout, env=env, **kw)
 
 
-def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 400):
+def launch(topology: Path, tmp_path: Path, *args: str, timeout: float = 400, **kw):
     """`agentd launch ... --json --quiet`: the completed process and the JSON it wrote."""
     out = tmp_path / "result.json"
-    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout)
+    result = agentd("launch", topology, "--json", out, "--quiet", *args, timeout=timeout,
+                    **kw)
     data = json.loads(out.read_text()) if out.exists() else None
     return result, data
 

@@ -91,6 +91,22 @@ def test_distributed_run_equals_the_centralised_solver(path, coupling, tmp_path)
     assert graph["GraphEdges:graph_type"] == [[2]]          # directed
 
 
+@pytest.mark.parametrize("links", ["unix", "tcp"])
+def test_local_links_leave_no_socket_behind_and_tcp_gives_the_same_run(links, tmp_path):
+    """Both kinds of local link give the centralised solver's run; the Unix sockets'
+    private directory is gone when the launcher ends."""
+    tmp = tmp_path / "tmp"
+    tmp.mkdir()
+    topo = with_overrides(load(FIRST), t_end=1.0)
+    result, data = launch(FIRST, tmp_path, "--t-end", "1", "--local-links", links,
+                          env={"TMPDIR": str(tmp)})
+    assert result.returncode == 1, result.stderr
+    reference = simulate(topo)
+    for a in topo.agents:
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id]
+    assert list(tmp.iterdir()) == []
+
+
 def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
     run_id = f"sigint-{os.getpid()}"
     rec = tmp_path / "interrupted.rrd"

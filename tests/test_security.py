@@ -335,12 +335,17 @@ def _tcp_listeners(pids: list[int]) -> list[str]:
 
 @pytest.mark.process
 @pytest.mark.skipif(os.geteuid() != 0, reason="needs root to act as another user")
-def test_another_local_user_cannot_join_a_secure_run(keydir, tmp_path):
+@pytest.mark.parametrize("mode", ["secure", "default"])
+def test_another_local_user_cannot_join_a_local_run(mode, keydir, tmp_path):
+    """Secure mode and the default alike: the run's links are Unix sockets in a 0700
+    directory; another user can neither open the hub's socket nor join over Zenoh, and no
+    process of the run listens on TCP."""
     from conftest import processes
     t0 = time.time()
     out = tmp_path / "r.json"
+    secure = ["--keys", str(keydir), "--host", "alpha"] if mode == "secure" else []
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--t-end",
-                             "20", "--keys", str(keydir), "--host", "alpha", "--json", str(out),
+                             "20", *secure, "--json", str(out),
                              "--quiet"], cwd=tmp_path, stdout=subprocess.PIPE,
                             stderr=subprocess.PIPE, text=True)
     uid, name = _other_user()

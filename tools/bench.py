@@ -72,14 +72,15 @@ def floor(n: int, rounds: int, *levers: str) -> dict:
     return json.loads(out.stdout)
 
 
-LEVERS = [("agentd's configuration (Zenoh's threads, ring channel, batched)", []),
+LEVERS = [("agentd's configuration (Zenoh's threads, ring channel, batched, Unix sockets)",
+           []),
           ("one Zenoh worker thread for rx/acc/net (not used: see placement.py)",
            ["--runtime", "one-worker"]),
           ("each process pinned to one CPU (agentd: --pin-cpus)", ["--affinity"]),
           ("publisher express (no batching)", ["--express"]),
           ("FIFO channel instead of ring", ["--recv", "fifo"]),
           ("receive by polling (try_recv loop)", ["--recv", "ring-poll"]),
-          ("Unix-socket links instead of loopback TCP", ["--unix"]),
+          ("loopback TCP links instead of Unix sockets", ["--links", "tcp"]),
           ("clients of one router instead of a peer mesh", ["--hub-routed"]),
           ("Zenoh low-latency transport (QoS off)", ["--lowlatency"])]
 
@@ -388,6 +389,13 @@ def main() -> None:
                 "recovery": repeat(reps, lambda: recovery(PAPER[1], "100", 4000)),
             }
 
+        log("local links: Unix sockets vs loopback TCP (paper case 1)")
+        t_links = "5" if a.quick else "15"
+        results["local_links"] = {"t_end": float(t_links), **{
+            links: repeat(reps, lambda k=links: launch(PAPER[1], "--t-end", t_links,
+                                                       "--local-links", k))
+            for links in ("unix", "tcp")}}
+
         log("secure mode: TLS and access control vs plain (paper case 1)")
         results["secure"] = secure_mode(tmp, reps, "5" if a.quick else "15")
 
@@ -414,6 +422,17 @@ def main() -> None:
         write_markdown(results, ROOT / "BENCHMARKS.md")
         written.append(ROOT / "BENCHMARKS.md")
     log(f"done in {results['bench_wall_s']:.0f} s: {', '.join(map(str, written))}")
+
+
+def comparison_row(label: str, base: list[dict], other: list[dict]) -> str:
+    """One table row: two sets of launches of the same run, and their rate ratio."""
+    b = stats([x["agent_stages_per_s"] for x in base])
+    o = stats([x["agent_stages_per_s"] for x in other])
+    same = all(x["final"] == base[0]["final"] for x in base + other)
+    cpu = [stats([x["cpu_us_per_agent_stage"] for x in runs])["median"]
+           for runs in (base, other)]
+    return (f"| {label} | {fmt(b)} | {fmt(o)} | {o['median'] / b['median']:.2f} | "
+            f"{cpu[0]:.0f} / {cpu[1]:.0f} | {same} |")
 
 
 def _median(values: list[float]) -> float | None:
@@ -565,23 +584,26 @@ def write_markdown(r: dict, path: Path) -> None:
                   f"{sec['t_end']:g} s, exact, not recorded)", "",
                   "Ratio: agent-stages/s of the secure run over the plain run, both measured "
                   "here. One host: the children reach the hub over a Unix socket under the "
-                  "access control (secure) or are gossiping peers on loopback TCP (plain). Two "
-                  "hosts: two launchers on this machine joined hub to hub on loopback, over "
+                  "access control (secure) or are gossiping peers linked by Unix sockets "
+                  "(plain). Two hosts: two launchers on this machine joined hub to hub on "
+                  "loopback, over "
                   "mutual TLS with the access control (secure) or plain TCP (plain).", "",
                   "| set-up | plain agent-stages/s | secure agent-stages/s | ratio | "
                   "CPU us per agent-stage plain / secure | same final states |",
                   "|---|---|---|---|---|---|"]
         for label, key in (("one host", "one_host"), ("two hosts", "two_hosts")):
-            plain, secure = sec[key]["plain"], sec[key]["secure"]
-            p_rate = stats([x["agent_stages_per_s"] for x in plain])
-            s_rate = stats([x["agent_stages_per_s"] for x in secure])
-            same = all(x["final"] == plain[0]["final"] for x in plain + secure)
-            lines.append(
-                f"| {label} | {fmt(p_rate)} | {fmt(s_rate)} | "
-                f"{s_rate['median'] / p_rate['median']:.2f} | "
-                f"{stats([x['cpu_us_per_agent_stage'] for x in plain])['median']:.0f} / "
-                f"{stats([x['cpu_us_per_agent_stage'] for x in secure])['median']:.0f} | "
-                f"{same} |")
+            lines.append(comparison_row(label, sec[key]["plain"], sec[key]["secure"]))
+
+    if "local_links" in r:
+        ll = r["local_links"]
+        lines += ["", f"## 7b. Local links: Unix sockets vs loopback TCP (paper case 1, t_end "
+                  f"= {ll['t_end']:g} s, exact, not recorded)", "",
+                  "Ratio: agent-stages/s with Unix sockets (agentd's default) over loopback "
+                  "TCP (`--local-links tcp`), both measured here.", "",
+                  "| set-up | TCP agent-stages/s | Unix agent-stages/s | ratio | "
+                  "CPU us per agent-stage TCP / Unix | same final states |",
+                  "|---|---|---|---|---|---|",
+                  comparison_row("one host, peer mesh", ll["tcp"], ll["unix"])]
 
     lines += ["", "## 8. The floor per process configuration (N = 4, issue #12's levers)", "",
               "One change at a time from agentd's configuration; CPU counts every thread of "

@@ -3,7 +3,7 @@ lockstep (no mathematics, no recording), with agentd's session settings.
 
     python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|ring|ring-poll|queue|asyncio]
         [--express | --no-express] [--lowlatency] [--runtime RON|default] [--affinity]
-        [--unix] [--hub-routed]
+        [--links unix|tcp] [--hub-routed]
 
 Process i listens to process i-1 only. In every round each process publishes {r, x} and waits
 for its neighbour's message of the same round. Prints one JSON line: agent-stage exchanges
@@ -13,7 +13,8 @@ blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop)
 (Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe).
 Process configurations (issue #12's levers): publisher `--express`, Zenoh's low-latency
 transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
-one CPU per member (`--affinity`), Unix-socket links instead of loopback TCP (`--unix`).
+one CPU per member (`--affinity`), loopback TCP links instead of Unix sockets
+(`--links tcp`; agentd's local links are Unix sockets).
 """
 
 from __future__ import annotations
@@ -59,7 +60,8 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     if opts.affinity:
         cpus = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpus[i % len(cpus)]})
-    listen = (f"unixsock-stream/{opts.unix}/m{i}.sock",) if opts.unix else ()
+    listen = (f"unixsock-stream/{opts.unix}/m{i}.sock",) if opts.unix and not opts.hub_routed \
+        else ()
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
                                           mode="client" if opts.hub_routed else "peer",
                                           tuning=tuning(opts)))
@@ -138,7 +140,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     """Run the floor once; figures over all members (opts: the command line's levers)."""
     opts = opts or parser().parse_args([])
     run = f"{time.time_ns()}"
-    private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.unix else None
+    private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.links == "unix" else None
     endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
     hub = open_session(NetworkOptions(listen=(endpoint,), tuning=tuning(opts),
                                       **({"mode": "router", "gossip": False}
@@ -170,7 +172,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
             "runtime": opts.runtime or "zenoh", "affinity": opts.affinity,
-            "unix": bool(opts.unix), "hub_routed": opts.hub_routed,
+            "links": opts.links, "hub_routed": opts.hub_routed,
             "agents": n, "rounds": rounds, "wall_s": wall,
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
@@ -208,7 +210,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--hub-routed", action="store_true",
                    help="members are clients of one router (agentd above MESH_LIMIT)")
     p.add_argument("--affinity", action="store_true")
-    p.add_argument("--unix", action="store_true")
+    p.add_argument("--links", choices=["unix", "tcp"], default="unix",
+                   help="Unix sockets in a private directory (as agentd) or loopback TCP")
     p.add_argument("--unix-dir", help=argparse.SUPPRESS)
     p.add_argument("--timeout", type=float, default=300.0,
                    help="seconds the whole ring may take (default 300)")

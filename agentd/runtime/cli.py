@@ -7,16 +7,12 @@ Zenoh config prints one message per problem and exits with code 2.
 from __future__ import annotations
 
 import argparse
-import errno
-import ipaddress
 import json
 import math
 import os
-import socket
 import stat
 import sys
 from collections.abc import Callable
-from dataclasses import replace
 from pathlib import Path
 
 from agentd.core.spec import RunSettings, Topology
@@ -30,7 +26,8 @@ from agentd.formats.topology import (
     load,
     with_overrides,
 )
-from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
+from agentd.runtime.errors import InputError
+from agentd.runtime.network_checks import host_part, network, secure_network
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 4
@@ -79,10 +76,6 @@ def count(text: str) -> int:
 def printable(text: str) -> str:
     """Terminal escapes and other control characters shown escaped, never emitted."""
     return "".join(ch if ch.isprintable() or ch == "\n" else repr(ch)[1:-1] for ch in text)
-
-
-class InputError(Exception):
-    pass
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -170,6 +163,10 @@ def _parser() -> argparse.ArgumentParser:
                          "the rest of the run is on other hosts (needs --run-id)")
     sp.add_argument("--expect-observer", action="store_true",
                     help="the run is recorded on another host: wait for its observer")
+    sp.add_argument("--local-links", choices=("unix", "tcp"), default="unix",
+                    help="links between this host's processes: Unix sockets in a private "
+                         "directory (default; no other local user can join) or loopback "
+                         "TCP")
     sp.add_argument("--pin-cpus", action="store_true",
                     help="pin each process to one CPU, round robin (measured slower for "
                          "agentd on 2 cores: BENCHMARKS.md)")
@@ -274,44 +271,6 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
-    if args.zenoh_config and not Path(args.zenoh_config).is_file():
-        raise InputError(f"{args.zenoh_config}: --zenoh-config: file not found")
-    net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config,
-                         multicast=args.multicast, mode=args.zenoh_mode)
-    try:
-        build(net)
-    except ZenohConfigError as exc:
-        raise InputError(f"--zenoh-config/--connect/--listen: {exc}") from None
-    if launch:
-        _insecure_check(args, net)
-    for endpoint in net.listen:
-        _check_listen(endpoint)
-    return net
-
-
-def _check_listen(endpoint: str) -> None:
-    """A tcp/udp --listen endpoint must be bindable here: not in use, an address of this
-    host (checked by binding it for a moment, on the address given only)."""
-    proto, _, rest = endpoint.partition("/")
-    if proto not in ("tcp", "udp", "tls", "quic"):
-        return
-    host, _, port = rest.split("#", 1)[0].rpartition(":")
-    host = host.strip("[]")
-    if not port.isdigit() or int(port) == 0:
-        return
-    family = socket.AF_INET6 if ":" in host else socket.AF_INET
-    kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
-    with socket.socket(family, kind) as sock:
-        try:
-            sock.bind((host, int(port)))
-        except OSError as exc:
-            why = {errno.EADDRINUSE: "port in use",
-                   errno.EADDRNOTAVAIL: "not an address of this host"}.get(exc.errno,
-                                                                           exc.strerror)
-            raise InputError(f"--listen: {endpoint}: {why}") from None
-
-
 def _output_path(path: str | None, flag: str, args: argparse.Namespace,
                  *, replace: bool | None = None) -> None:
     """An output file must be new (or --force), a regular file, writable, and not one of
@@ -376,108 +335,6 @@ def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] |
     return ids
 
 
-LOOPBACK_NAMES = ("localhost",)
-
-
-def _beyond_loopback(endpoint: str) -> bool:
-    """An IP endpoint whose address is not loopback (Unix sockets never are)."""
-    proto, _, rest = endpoint.partition("/")
-    if proto not in ("tcp", "udp", "tls", "quic", "ws"):
-        return False
-    host = rest.split("#", 1)[0].rpartition(":")[0].strip("[]")
-    if host in LOOPBACK_NAMES:
-        return False
-    try:
-        return not ipaddress.ip_address(host).is_loopback
-    except ValueError:
-        return True                     # a host name: may resolve anywhere
-
-
-def _host_part(args: argparse.Namespace, topo: Topology) -> None:
-    """--host NAME: this host's agents and recording role from the [hosts] table."""
-    if args.host is None:
-        if args.keys:
-            raise InputError("--keys: needs --host NAME (the certificate to use)")
-        return
-    if not HOST_PATTERN.match(args.host):
-        raise InputError(f"--host: {args.host!r}: not a host name")
-    if not topo.hosts:
-        if args.agents is not None or args.expect_observer:
-            raise InputError("--host: the file has no [hosts] table; without one, --host runs "
-                             "every agent here")
-        return
-    spec = topo.host(args.host)
-    if spec is None:
-        raise InputError(f"{args.topology}: --host: no host {args.host!r} in [hosts] "
-                         f"(hosts: {', '.join(h.name for h in topo.hosts)})")
-    if args.agents is not None:
-        raise InputError("--agents: not with --host (the [hosts] table says which agents run "
-                         "here)")
-    if not args.run_id and len(topo.hosts) > 1:
-        raise InputError("--host: a run split across hosts needs the same --run-id on every "
-                         "host")
-    recorder = next((h.name for h in topo.hosts if h.records), None)
-    if args.record and recorder != args.host:
-        raise InputError(f"--record: host {args.host!r} does not record this run"
-                         + (f" ({recorder!r} does)" if recorder else
-                            " (no host has record = true)"))
-    if recorder == args.host and not args.record:
-        raise InputError(f"--record: host {args.host!r} records this run ([hosts.{args.host}] "
-                         f"record = true): give --record FILE")
-    if args.expect_observer:
-        raise InputError("--expect-observer: not with --host (the [hosts] table says who "
-                         "records)")
-    args.agents = ",".join(spec.agents) or "none"
-    args.expect_observer = recorder is not None and recorder != args.host
-    if spec.listen and not args.listen:
-        args.listen = [spec.listen]
-    # Hubs link directly, each to every host before it in the table (a full mesh: the
-    # access control trusts a link for its own host's keys only, so nothing is relayed).
-    for other in topo.hosts[:topo.hosts.index(spec)]:
-        if other.listen and other.listen not in args.connect:
-            args.connect.append(other.listen)
-
-
-def _secure_network(args: argparse.Namespace, topo: Topology, net: NetworkOptions,
-                    run_id: str) -> NetworkOptions:
-    """--keys: the same network, over mutual TLS, with the hub's access control."""
-    from agentd.formats.access_policy import access_control
-    from agentd.runtime.keys import KeysError, for_host
-    if args.zenoh_config:
-        raise InputError("--keys: not with --zenoh-config (agentd configures TLS and the "
-                         "access control itself)")
-    for flag, endpoints in (("--listen", net.listen), ("--connect", net.connect)):
-        for endpoint in endpoints:
-            if not endpoint.startswith("tls/"):
-                raise InputError(f"{flag}: {endpoint}: secure mode links hosts over TLS "
-                                 f"only: use tls/ADDRESS:PORT")
-    try:
-        tls = for_host(args.keys, args.host)
-    except KeysError as exc:
-        raise InputError(str(exc)) from None
-    access = json.dumps(access_control(topo, run_id, args.host))
-    secure = replace(net, tls=tls, access=access)
-    try:
-        build(secure)
-    except ZenohConfigError as exc:
-        raise InputError(f"--keys: {exc}") from None
-    return secure
-
-
-def _insecure_check(args: argparse.Namespace, net: NetworkOptions) -> None:
-    beyond = [e for e in net.listen + net.connect if _beyond_loopback(e)]
-    reasons = beyond + (["--multicast"] if net.multicast else []) \
-        + ([f"--zenoh-config {net.config_file}"] if net.config_file else [])
-    if not reasons or args.keys:
-        return
-    if not args.insecure:
-        raise InputError(f"{', '.join(reasons)}: reaches beyond this machine without "
-                         f"authentication; give --keys DIR --host NAME (README, "
-                         f"\"Security\"), or --insecure to allow anyone on the network in")
-    print(f"warning: --insecure: {', '.join(reasons)}: any host that reaches these "
-          f"endpoints can join, read and steer this run", file=sys.stderr)
-
-
 def cmd_keys(args: argparse.Namespace) -> int:
     from agentd.runtime import keys
     try:
@@ -498,8 +355,8 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
-    _host_part(args, topo)
-    net = _network(args, launch=True)
+    host_part(args, topo)
+    net = network(args, launch=True)
     _output_path(args.record, "--record", args)
     _output_path(args.json, "--json", args)
     if args.record and args.json and Path(args.record).resolve() == Path(args.json).resolve():
@@ -514,14 +371,14 @@ def cmd_launch(args: argparse.Namespace) -> int:
         raise InputError("--resume: needs the --run-id of the run to rejoin")
     run_id = _run_id(args.run_id) or launcher.new_run_id()
     if args.keys:
-        net = _secure_network(args, topo, net, run_id)
+        net = secure_network(args, topo, net, run_id)
     args.run_dir = _run_dir(args, run_id)
     opts = launcher.LaunchOptions(run_id=run_id, record=args.record,
                                   child_args=_child_args(args), agents=agents,
                                   expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet, resume=args.resume,
-                                  pin_cpus=args.pin_cpus,
+                                  pin_cpus=args.pin_cpus, local_links=args.local_links,
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)
     return launcher.main(topo, opts, net)
@@ -624,7 +481,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                               run_dir=args.run_dir, resume=args.resume,
                               tolerate_departures=(topo.settings.restart == "on-failure"
                                                    or args.resume))
-    return agent.main(topo, args.id, opts, _network(args))
+    return agent.main(topo, args.id, opts, network(args))
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
@@ -633,7 +490,7 @@ def cmd_observer(args: argparse.Namespace) -> int:
     _output_path(args.out, "--out", args, replace=True)   # the launcher checked it
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
                                     start_timeout=args.start_timeout, resume=args.resume)
-    return observer.main(topo, opts, _network(args))
+    return observer.main(topo, opts, network(args))
 
 
 def _recording(path: str, flag: str = "RRD") -> None:

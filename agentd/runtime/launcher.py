@@ -81,6 +81,7 @@ class LaunchOptions:
     resume: bool = False                   # this host's processes continue from checkpoints
     error_estimate: Callable[[], dict | None] | None = None   # a centralised side run
     pin_cpus: bool = False                 # each child on one CPU, round robin (placement)
+    local_links: str = "unix"              # this host's links: "unix" sockets or loopback "tcp"
 
 
 @dataclass
@@ -101,12 +102,16 @@ class Launcher:
         self.failed: list[tuple[str, int]] = []
         self.interrupted = False
         self._stop = asyncio.Event()
-        self._private_dir: str | None = None     # secure mode: holds the hub's Unix socket
+        self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
+        self._peer_sockets = False               # each child peer listens on its own socket
 
-    def _command(self, role: str, *extra: str) -> list[str]:
+    def _command(self, role: str, *extra: str, link: str) -> list[str]:
+        """A child's command line; `link` names its own Unix socket (peer mesh only)."""
+        own = (["--listen", f"unixsock-stream/{self._private_dir}/{link}.sock"]
+               if self._peer_sockets else [])
         return [sys.executable, "-m", "agentd", role, self.topo.path,
                 "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
-                *self.opts.child_args, *self.child_net.to_args(), *extra]
+                *self.opts.child_args, *self.child_net.to_args(), *own, *extra]
 
     async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process:
         index = next((k for k, c in enumerate(self.children) if c.command == cmd),
@@ -271,12 +276,13 @@ class Launcher:
                     return EXIT_BAD_INPUT
             if self.opts.record:
                 await self._spawn("observer", self._command("observer", "--out",
-                                                             self.opts.record))
+                                                             self.opts.record, link="obs"))
             observed = bool(self.opts.record) or self.opts.expect_observer
-            for a in self._local_agents():
+            for k, a in enumerate(self._local_agents()):
                 await self._spawn(f"agent {a}",
                                   self._command("agent", "--id", a,
-                                                *(["--record"] if observed else [])))
+                                                *(["--record"] if observed else []),
+                                                link=f"a{k}"))
             watchers = [asyncio.create_task(self._watch(c)) for c in self.children]
             all_done = asyncio.ensure_future(asyncio.gather(*watchers))
             stop = asyncio.ensure_future(self._stop.wait())
@@ -297,21 +303,24 @@ class Launcher:
         return self._report(time.perf_counter() - self.t0)
 
     def _hub_and_children(self) -> tuple[NetworkOptions, NetworkOptions]:
-        """The hub's network options and its local children's. Secure mode: the hub is a
-        router speaking mutual TLS to other hosts under its access control, and local
-        children reach it over a Unix socket in a directory only this user can enter
-        (mkdtemp: 0700). On a LAN or above MESH_LIMIT processes the children are clients of
-        the hub as a router; otherwise they are peers that meet at the hub's endpoint."""
-        if self.net.tls:
-            remove_stale_private_dirs(tempfile.gettempdir())
-            self._private_dir = tempfile.mkdtemp(prefix=f"{PRIVATE_DIR_PREFIX}{os.getpid()}-")
+        """The hub's network options and its local children's. The local links are Unix
+        sockets in a directory only this user can enter (mkdtemp: 0700), so no other local
+        user can join the run (loopback TCP with `local_links = "tcp"`). Secure mode: the
+        hub is a router speaking mutual TLS to other hosts under its access control. On a
+        LAN, in secure mode or above MESH_LIMIT processes the children are clients of the
+        hub as a router; otherwise they are peers that meet at the hub and link directly,
+        each listening on its own socket."""
+        if self.net.tls or self.opts.local_links == "unix":
+            self._private_dir = private_dir()
             local = f"unixsock-stream/{self._private_dir}/hub.sock"
         else:
             local = free_loopback_endpoint()
         if self.net.tls or self.net.is_lan or self._process_count() > MESH_LIMIT:
             return (replace(self.net, mode="router", gossip=False, extra_listen=(local,)),
                     NetworkOptions(connect=(local,), mode="client"))
-        return NetworkOptions(listen=(local,)), NetworkOptions(connect=(local,))
+        self._peer_sockets = self._private_dir is not None
+        return (NetworkOptions(listen=(local,)),
+                NetworkOptions(connect=(local,)))
 
     def _process_count(self) -> int:
         return len(self._local_agents()) + (1 if self.opts.record else 0)
@@ -455,6 +464,22 @@ async def lines(stream: asyncio.StreamReader):
             pending, skipping = b"", True
     if pending and not skipping:
         yield pending[:MAX_LINE]
+
+
+SOCKET_PATH_MAX = 107     # bytes of a Unix socket path (sun_path holds 108 with the NUL)
+LONGEST_SOCKET = "/a9999.sock"
+
+
+def private_dir() -> str:
+    """A new directory for this run's Unix sockets, only this user can enter (0700); in the
+    system's temporary directory, or in /tmp if $TMPDIR is too long for socket paths. Ones
+    left by launchers that were killed are removed first."""
+    root = tempfile.gettempdir()
+    longest = f"{root}/{PRIVATE_DIR_PREFIX}{os.getpid()}-{'x' * 8}{LONGEST_SOCKET}"
+    if len(os.fsencode(longest)) > SOCKET_PATH_MAX:
+        root = "/tmp"
+    remove_stale_private_dirs(root)
+    return tempfile.mkdtemp(prefix=f"{PRIVATE_DIR_PREFIX}{os.getpid()}-", dir=root)
 
 
 def remove_stale_private_dirs(root: str) -> list[str]:

@@ -1,0 +1,82 @@
+"""This work tree against an earlier commit, back to back on one machine: the lockstep rate of
+one run through the launcher, the two alternating (ABBA...) so that a machine whose speed
+drifts during the measurement does not favour either.
+
+    python tools/versus.py 4df0ce7 [--reps 6] [--t-end 40] [--topology FILE] [-- ARGS...]
+
+The earlier commit is checked out in a temporary git worktree (removed at the end) and run
+with this interpreter (PYTHONPATH points at its tree). ARGS after `--` go to both launches
+(e.g. `--coupling hold`; both versions must know them). Prints one line per run and the
+medians; exit 1 if a run fails. Runs stay on loopback like every agentd run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run(tree: Path, topology: str, t_end: str, args: list[str]) -> dict:
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "run.json"
+        proc = subprocess.run(
+            [sys.executable, "-m", "agentd", "launch", str(tree / topology), "--quiet",
+             "--json", str(out), "--t-end", t_end, *args],
+            cwd=tmp, env={**os.environ, "PYTHONPATH": str(tree)}, capture_output=True,
+            text=True, timeout=1800)
+        if proc.returncode not in (0, 1) or not out.exists():
+            raise SystemExit(f"versus: run in {tree} failed ({proc.returncode}):\n"
+                             f"{proc.stderr[-2000:]}")
+        data = json.loads(out.read_text())
+    agents = data["agents"].values()
+    stages = data["summary"]["steps"] * (1 if "hold" in args else 4) + 1
+    run_s = max(a["run_s"] for a in agents)
+    return {"agent_stages_per_s": len(agents) * stages / run_s,
+            "cpu_us_per_agent_stage": 1e6 * sum(a["run_cpu_s"] for a in agents)
+            / (len(agents) * stages)}
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("commit")
+    p.add_argument("--reps", type=int, default=6)
+    p.add_argument("--t-end", default="40")
+    p.add_argument("--topology", default="topologies/psillakis-first-order.toml")
+    p.add_argument("args", nargs="*", help="after --: arguments for both launches")
+    a = p.parse_args()
+    with tempfile.TemporaryDirectory(prefix="agentd-versus-") as tmp:
+        old = Path(tmp) / "old"
+        subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old),
+                        a.commit], check=True, capture_output=True)
+        try:
+            trees = {"old": old, "new": ROOT}
+            got: dict[str, list[dict]] = {"old": [], "new": []}
+            for k in range(a.reps):
+                order = ("old", "new") if k % 4 in (0, 3) else ("new", "old")
+                for name in order:
+                    r = run(trees[name], a.topology, a.t_end, a.args)
+                    got[name].append(r)
+                    print(f"{name} {r['agent_stages_per_s']:.4g} agent-stages/s "
+                          f"{r['cpu_us_per_agent_stage']:.0f} us CPU per agent-stage",
+                          flush=True)
+        finally:
+            subprocess.run(["git", "-C", str(ROOT), "worktree", "remove", "--force",
+                            str(old)], capture_output=True)
+    med = {n: statistics.median(r["agent_stages_per_s"] for r in rs) for n, rs in got.items()}
+    cpu = {n: statistics.median(r["cpu_us_per_agent_stage"] for r in rs)
+           for n, rs in got.items()}
+    for n in ("old", "new"):
+        print(f"{n}: median {med[n]:.4g} agent-stages/s, {cpu[n]:.0f} us CPU per agent-stage")
+    print(f"new/old: {med['new'] / med['old']:.3f} ({a.commit} -> work tree, {a.reps} each)")
+
+
+if __name__ == "__main__":
+    main()
