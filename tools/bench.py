@@ -1,6 +1,6 @@
 """agentd benchmarks, measured against a floor measured in the same run.
 
-    python tools/bench.py            # about 6-7 minutes on a 2-core machine
+    python tools/bench.py            # about 15 minutes on a 2-core machine
     python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
     python tools/bench.py --full     # more graphs at N = 16, 64; the paper's cases 3 times
     python tools/bench.py --quick --json summary.json   # the JSON has a `targets` list
