@@ -104,7 +104,8 @@ def main() -> None:
                                                                      False)))
                 sent += 1
             k += 1
-            time.sleep(0.001)
+            if k % 10 == 0:
+                time.sleep(0.001)        # a flood, yet bounded by --count and --seconds
         if not agents:
             time.sleep(min(args.seconds, 5.0))
     finally:

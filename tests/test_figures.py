@@ -195,7 +195,7 @@ def test_the_web_viewer_screenshot_shows_the_recording(recorded, tmp_path):
     rec_path, _ = recorded["psillakis-first-order"]
     out = tmp_path / "viewer.png"
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "screenshot.py"), str(rec_path),
-                           "-o", str(out), "--wait", "30"], capture_output=True, text=True,
+                           "-o", str(out), "--wait", "15"], capture_output=True, text=True,
                           timeout=300)
     assert done.returncode == 0, done.stderr
     pixels = (image.imread(out)[..., :3] * 255).round().astype(int)

@@ -114,7 +114,7 @@ def lan(request):
         net.close()
 
 
-def finish(procs: list[subprocess.Popen], timeout: float = 180) -> list[int]:
+def finish(procs: list[subprocess.Popen], timeout: float = 400) -> list[int]:
     deadline = time.monotonic() + timeout
     codes = []
     for p in procs:

@@ -96,7 +96,7 @@ def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int) -> tuple[int, 
             os.kill(targets[0], signal.SIGSTOP if kind == "stop" else signal.SIGKILL)
         assert time.monotonic() < deadline, "".join(log[-30:])
     proc.wait(timeout=60)
-    assert not plan, f"faults not all applied: {plan}"
+    assert not plan, f"faults not all applied: {plan}\n" + "".join(log[-30:])
     return proc.returncode, "".join(log), json.loads(out.read_text())
 
 

@@ -25,6 +25,7 @@ import time
 from pathlib import Path
 
 INSIDE = "AGENTD_SCREENSHOT_INSIDE"
+SETTLE_S = 3.0    # between shots while waiting for the drawing to settle
 
 
 def free_port() -> int:
@@ -111,7 +112,9 @@ class DevTools:
 
 
 def capture(url: str, profile: Path, args: argparse.Namespace) -> bytes:
-    """Open `url`, give the viewer `args.wait` seconds to load and draw, take the shot."""
+    """Open `url`, give the viewer at least `args.wait` seconds to load and draw, then take
+    shots every SETTLE_S until two in a row are the same (drawing has settled; on a slow
+    machine it takes longer) or `args.max_wait` seconds have passed; the last shot."""
     tools = DevTools([browser(), "--headless=new", "--no-sandbox", "--no-first-run",
                       "--use-angle=swiftshader", "--enable-unsafe-swiftshader",
                       "--ignore-gpu-blocklist", "--hide-scrollbars",
@@ -124,9 +127,16 @@ def capture(url: str, profile: Path, args: argparse.Namespace) -> bytes:
         tools.call("Emulation.setDeviceMetricsOverride",
                    {"width": args.width, "height": args.height, "deviceScaleFactor": 1,
                     "mobile": False}, session)
+        deadline = time.monotonic() + max(args.wait, args.max_wait)
         time.sleep(args.wait)
-        shot = tools.call("Page.captureScreenshot", {"format": "png"}, session)
-        return base64.b64decode(shot["data"])
+        shot = tools.call("Page.captureScreenshot", {"format": "png"}, session)["data"]
+        while time.monotonic() < deadline:
+            time.sleep(SETTLE_S)
+            previous = shot
+            shot = tools.call("Page.captureScreenshot", {"format": "png"}, session)["data"]
+            if shot == previous:
+                break
+        return base64.b64decode(shot)
     finally:
         tools.close()
 
@@ -168,8 +178,11 @@ def main() -> None:
     p.add_argument("-o", "--output", default="viewer.png")
     p.add_argument("--width", type=int, default=1600)
     p.add_argument("--height", type=int, default=1000)
-    p.add_argument("--wait", type=float, default=25.0,
-                   help="seconds the page gets to load and render before the shot")
+    p.add_argument("--wait", type=float, default=15.0,
+                   help="seconds the page gets to load and render before the first shot")
+    p.add_argument("--max-wait", type=float, default=150.0,
+                   help="seconds after which the shot is taken even if the drawing still "
+                        "changes")
     args = p.parse_args()
     if not Path(args.recording).is_file():
         raise SystemExit(f"screenshot: {args.recording}: no such file")

@@ -491,11 +491,23 @@ def remove_stale_private_dirs(root: str) -> list[str]:
             match = re.fullmatch(rf"{PRIVATE_DIR_PREFIX}(\d+)-\w+", entry.name)
             if (match is None or not entry.is_dir(follow_symlinks=False)
                     or entry.stat(follow_symlinks=False).st_uid != os.getuid()
-                    or _process_exists(int(match[1]))):
+                    or _process_exists(int(match[1]))
+                    or _hub_answers(os.path.join(entry.path, "hub.sock"))):
                 continue
             shutil.rmtree(entry.path, ignore_errors=True)
             removed.append(entry.path)
     return removed
+
+
+def _hub_answers(path: str) -> bool:
+    """A launcher in another PID namespace is not seen by its pid: a hub socket that accepts
+    a connection belongs to a live run."""
+    with socket.socket(socket.AF_UNIX) as probe:
+        try:
+            probe.connect(path)
+        except OSError:
+            return False
+    return True
 
 
 def _process_exists(pid: int) -> bool:
