@@ -55,7 +55,7 @@ EXIT_BAD_INPUT = 2
 # exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
 # instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
 MESH_LIMIT = 16
-PRIVATE_DIR_PREFIX = "agentd-"   # secure mode: <tmp>/agentd-<launcher pid>-<random>/hub.sock
+PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
 
 
 def new_run_id() -> str:
@@ -103,12 +103,11 @@ class Launcher:
         self.interrupted = False
         self._stop = asyncio.Event()
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
-        self._peer_sockets = False               # each child peer listens on its own socket
 
     def _command(self, role: str, *extra: str, link: str) -> list[str]:
         """A child's command line; `link` names its own Unix socket (peer mesh only)."""
         own = (["--listen", f"unixsock-stream/{self._private_dir}/{link}.sock"]
-               if self._peer_sockets else [])
+               if self._private_dir and self.child_net.mode == "peer" else [])
         return [sys.executable, "-m", "agentd", role, self.topo.path,
                 "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
                 *self.opts.child_args, *self.child_net.to_args(), *own, *extra]
@@ -318,7 +317,6 @@ class Launcher:
         if self.net.tls or self.net.is_lan or self._process_count() > MESH_LIMIT:
             return (replace(self.net, mode="router", gossip=False, extra_listen=(local,)),
                     NetworkOptions(connect=(local,), mode="client"))
-        self._peer_sockets = self._private_dir is not None
         return (NetworkOptions(listen=(local,)),
                 NetworkOptions(connect=(local,)))
 
@@ -483,8 +481,8 @@ def private_dir() -> str:
 
 
 def remove_stale_private_dirs(root: str) -> list[str]:
-    """Remove the private directories of secure launchers of this user that are gone (a
-    SIGKILLed launcher cannot clean up after itself); returns what was removed."""
+    """Remove the private directories of this user's launchers that are gone (a SIGKILLed
+    launcher cannot clean up after itself); returns what was removed."""
     removed = []
     with os.scandir(root) as entries:
         for entry in entries:
