@@ -133,15 +133,25 @@ def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
     assert check.returncode == 0, check.stderr
 
 
-MALFORMED = [
+def stage_record(ver=wire.VERSION, stage=0, step=0, x=1.0, v=0.0, sender=b"1") -> bytes:
+    return wire.STAGE_RECORD.pack(ver, stage, step, x, v) + sender
+
+
+MALFORMED_STAGE = [
+    b"\x00\x01garbage",
+    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": 1.0, "v": 0.0}),
+    stage_record(ver=99),
+    stage_record(step=5, sender=b"2"),
+    stage_record(stage=7),
+    stage_record(step=3, stage=1, x=float("nan")),
+    stage_record(v=float("inf")),
+    stage_record(step=10 ** 9),
+]
+MALFORMED_TELEMETRY = [
     b"\x00\x01garbage",
     msgpack.packb([1, 2]),
-    msgpack.packb({"ver": 99, "id": "1", "step": 0, "stage": 0, "x": 1.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "2", "step": 5, "stage": 0, "x": 1.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 7, "x": 1.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 3, "stage": 1, "x": "NaN", "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": float("nan"), "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 10 ** 9, "stage": 0, "x": 1.0, "v": 0.0}),
+    msgpack.packb({"ver": 99, "id": "2", "first": 0}),
+    msgpack.packb({"ver": wire.VERSION, "id": "2", "first": "0"}),
 ]
 
 
@@ -160,10 +170,11 @@ def test_malformed_messages_are_dropped_counted_and_the_run_completes(tmp_path):
         telemetry = session.declare_publisher(wire.telemetry_key(run_id, "2"))
         try:
             while not stop.is_set():
-                for payload in MALFORMED:
+                for payload in MALFORMED_STAGE:
                     stage.put(payload)
-                    telemetry.put(payload)
                     sent["n"] += 1
+                for payload in MALFORMED_TELEMETRY:
+                    telemetry.put(payload)
                 time.sleep(0.005)
         finally:
             stage.undeclare()
@@ -185,8 +196,8 @@ def test_malformed_messages_are_dropped_counted_and_the_run_completes(tmp_path):
     assert victim["dropped"] > 0, victim
     reasons = victim["drop_reasons"]
     assert sum(reasons.values()) == victim["dropped"]
-    for expected in ("not msgpack", "not a map", "bad version", "wrong sender", "bad tag",
-                     "bad field", "non-finite value", "tag too far ahead"):
+    for expected in ("bad length", "bad version", "wrong sender", "bad tag",
+                     "non-finite value", "tag too far ahead"):
         assert reasons.get(expected, 0) > 0, (expected, reasons)
     assert all(data["agents"][i]["dropped"] == 0 for i in ("1", "2", "3"))
     assert data["observer"]["bad_messages"] > 0

@@ -1,4 +1,5 @@
 import math
+import struct
 from array import array
 
 import msgpack
@@ -14,34 +15,39 @@ def test_stage_round_trip_is_exact():
     assert (got.step, got.stage, got.x, got.v) == (17, 3, x, v)
 
 
-def test_stage_message_is_the_documented_msgpack_map():
-    msg = msgpack.unpackb(wire.encode_stage("a", 1, 2, 0.5, 0.0))
-    assert msg == {"ver": 1, "id": "a", "step": 1, "stage": 2, "x": 0.5, "v": 0.0}
+def test_stage_message_is_the_documented_record():
+    payload = wire.encode_stage("a7", 1, 2, 0.5, -0.0)
+    assert len(payload) == 26 + 2
+    assert struct.unpack("<BBqdd", payload[:26]) == (wire.VERSION, 2, 1, 0.5, -0.0)
+    assert payload[26:] == b"a7"
+
+
+def record(ver=wire.VERSION, stage=0, step=0, x=0.0, v=0.0, sender=b"1") -> bytes:
+    return struct.pack("<BBqdd", ver, stage, step, x, v) + sender
 
 
 BAD_STAGE = [
-    b"",
-    b"\xc1garbage",
-    msgpack.packb([1, 2, 3]),
-    msgpack.packb({"ver": 2, "id": "1", "step": 0, "stage": 0, "x": 0.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "2", "step": 0, "stage": 0, "x": 0.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 4, "x": 0.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": -1, "stage": 0, "x": 0.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": "1", "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": math.nan, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "step": True, "stage": 0, "x": 0.0, "v": 0.0}),
-    msgpack.packb({"ver": 1, "id": "1", "stage": 0, "x": 0.0, "v": 0.0}),
-    msgpack.packb({1: 2}),
+    (b"", "bad length"),
+    (b"\xc1garbage", "bad length"),
+    (record()[:26], "bad length"),                    # no sender id
+    (record()[:25], "bad length"),                    # cut inside the record
+    (msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": 0.0, "v": 0.0}),
+     "bad version"),                                  # a version-1 peer's map
+    (record(ver=1), "bad version"),
+    (record(ver=0), "bad version"),
+    (record(sender=b"2"), "wrong sender"),
+    (record(sender=b"11"), "wrong sender"),
+    (record(sender=b"1\x00"), "wrong sender"),
+    (record(stage=4), "bad tag"),
+    (record(stage=255), "bad tag"),
+    (record(step=-1), "bad tag"),
+    (record(x=math.nan), "non-finite value"),
+    (record(v=math.inf), "non-finite value"),
+    (record(x=-math.inf), "non-finite value"),
 ]
 
 
-BAD_STAGE_REASONS = ["not msgpack", "not msgpack", "not a map", "bad version", "wrong sender",
-                     "bad tag", "bad tag", "bad field", "non-finite value", "bad field",
-                     "bad field", "not msgpack"]
-
-
-@pytest.mark.parametrize(("payload", "reason"),
-                         list(zip(BAD_STAGE, BAD_STAGE_REASONS, strict=True)))
+@pytest.mark.parametrize(("payload", "reason"), BAD_STAGE)
 def test_malformed_stage_messages_raise_wire_error_with_a_fixed_reason(payload, reason):
     with pytest.raises(wire.WireError) as info:
         wire.decode_stage(payload, "1")

@@ -2,12 +2,16 @@
 one run through the launcher, the two alternating (ABBA...) so that a machine whose speed
 drifts during the measurement does not favour either.
 
-    python tools/versus.py 4df0ce7 [--reps 6] [--t-end 40] [--topology FILE] [-- ARGS...]
+    python tools/versus.py 4df0ce7 [--reps 6] [--t-end 40] [--topology FILE]
+                           [--this-args "ARGS"] [-- ARGS...]
 
 The earlier commit is checked out in a temporary git worktree (removed at the end) and run
 with this interpreter (PYTHONPATH points at its tree). ARGS after `--` go to both launches
-(e.g. `--coupling hold`; both versions must know them). Prints one line per run and the
-medians; exit 1 if a run fails. Runs stay on loopback like every agentd run.
+(e.g. `--coupling hold`; both versions must know them); `--this-args` go to this tree's
+launches only (e.g. "--local-links tcp", an option the earlier commit does not have). Prints
+one line per run, the medians and the median of the ratios of the runs made back to back;
+exit 1 if a run fails. A topology given as an absolute path is used by both trees. Runs
+stay on loopback like every agentd run.
 """
 
 from __future__ import annotations
@@ -50,6 +54,7 @@ def main() -> None:
     p.add_argument("--reps", type=int, default=6)
     p.add_argument("--t-end", default="40")
     p.add_argument("--topology", default="topologies/psillakis-first-order.toml")
+    p.add_argument("--this-args", default="", help="arguments for this tree's launches only")
     p.add_argument("args", nargs="*", help="after --: arguments for both launches")
     a = p.parse_args()
     with tempfile.TemporaryDirectory(prefix="agentd-versus-") as tmp:
@@ -58,11 +63,12 @@ def main() -> None:
                         a.commit], check=True, capture_output=True)
         try:
             trees = {"old": old, "new": ROOT}
+            extra = {"old": [], "new": a.this_args.split()}
             got: dict[str, list[dict]] = {"old": [], "new": []}
             for k in range(a.reps):
                 order = ("old", "new") if k % 4 in (0, 3) else ("new", "old")
                 for name in order:
-                    r = run(trees[name], a.topology, a.t_end, a.args)
+                    r = run(trees[name], a.topology, a.t_end, a.args + extra[name])
                     got[name].append(r)
                     print(f"{name} {r['agent_stages_per_s']:.4g} agent-stages/s "
                           f"{r['cpu_us_per_agent_stage']:.0f} us CPU per agent-stage",
@@ -75,7 +81,10 @@ def main() -> None:
            for n, rs in got.items()}
     for n in ("old", "new"):
         print(f"{n}: median {med[n]:.4g} agent-stages/s, {cpu[n]:.0f} us CPU per agent-stage")
-    print(f"new/old: {med['new'] / med['old']:.3f} ({a.commit} -> work tree, {a.reps} each)")
+    pairs = [n["agent_stages_per_s"] / o["agent_stages_per_s"]
+             for n, o in zip(got["new"], got["old"], strict=True)]
+    print(f"new/old: {med['new'] / med['old']:.3f} ({a.commit} -> work tree, {a.reps} each); "
+          f"median of back-to-back ratios {statistics.median(pairs):.3f}")
 
 
 if __name__ == "__main__":

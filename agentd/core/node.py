@@ -93,7 +93,8 @@ class AgentNode:
         except NonFiniteState as exc:
             exc.agent = self.id
             raise
-        value = StageValue(*divmod(tag, STAGES), x, v)
+        step, stage = divmod(tag, STAGES)
+        value = StageValue(step, stage, x, v)
         self._window[tag % self.window_size] = value
         return value
 
@@ -152,34 +153,44 @@ class AgentNode:
         """(neighbour, its inbox, its ring of used values), in neighbour order."""
         return tuple((j, self._inbox[j], self._used[j]) for j in self.neighbours)
 
-    def advance(self) -> None:
-        """Evaluate the current point (every needed value is in) and move to the next."""
+    def advance(self) -> bool:
+        """Evaluate the current point (every needed value is in) and move to the next;
+        True if a telemetry batch is ready (take_batches)."""
         tag = self.tag
-        if tag == self.final or self._mask[tag % STAGES]:
+        stage = tag % STAGES
+        last = tag == self.final
+        if last or self._mask[stage]:
             if self._sent < tag:
                 raise RuntimeError("advance() before the own stage value was handed out")
             xs, vs = [], []
             slot = tag % self.window_size
             for _, inbox, used in self._lanes:
                 value = used[slot] = inbox.pop(tag)
-                xs.append(value.x)
-                vs.append(value.v)
+                xs.append(value[2])
+                vs.append(value[3])
             self._held = (xs, vs)
+        else:
+            xs, vs = self._held
         integ = self.integrator
-        last = tag == self.final
-        y_n = integ.y
         try:
-            signals = integ.advance(*self._held, integrate=not last)
+            if stage:                          # stages 1-3: no sample, never the final point
+                integ.advance(xs, vs)
+            else:
+                y_n = integ.y
+                signals = integ.advance(xs, vs, not last)
         except NonFiniteState as exc:
             exc.agent = self.id
             raise
-        if tag % STAGES == 0:
-            self.log.append((tag // STAGES) * self.settings.dt, y_n, signals)
-            if len(self.log) == self.settings.telemetry_batch or last:
-                self._batches.append(self.log.cut(self.id, self._batch_first, last,
-                                                  self.dropped))
-                self._batch_first = tag // STAGES + 1
         self.tag = tag + 1
+        if stage:
+            return False
+        log = self.log
+        log.append((tag // STAGES) * self.settings.dt, y_n, signals)
+        if len(log) == self.settings.telemetry_batch or last:
+            self._batches.append(log.cut(self.id, self._batch_first, last, self.dropped))
+            self._batch_first = tag // STAGES + 1
+            return True
+        return False
 
     def poll(self) -> list[StageValue]:
         """Advance as far as the delivered values allow; the own values to publish."""

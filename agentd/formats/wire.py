@@ -1,11 +1,14 @@
-"""Wire format (msgpack, versioned) and key expressions of a run. See README "Wire format".
+"""Wire format (versioned) and key expressions of a run. See README "Wire format".
+
+Stage values, the lockstep's hot path, are fixed-layout little-endian records (one
+struct call each way); telemetry batches, a few per second, are msgpack maps.
 
 All keys live under agentd/<run-id>/ so concurrent runs never see each other's traffic.
 """
 
 from __future__ import annotations
 
-import math
+import struct
 import sys
 from array import array
 
@@ -15,10 +18,10 @@ from agentd.core.node import StageValue
 from agentd.core.rk4 import STAGES
 from agentd.core.samples import COLUMNS, TelemetryBatch
 
-VERSION = 1
+VERSION = 2
 # Why a message was refused: a fixed set (the counters a sender can never extend).
-WIRE_REASONS = ("not msgpack", "not a map", "bad version", "wrong sender", "bad field",
-                "bad tag", "non-finite value", "bad telemetry")
+WIRE_REASONS = ("bad length", "not msgpack", "not a map", "bad version", "wrong sender",
+                "bad field", "bad tag", "non-finite value", "bad telemetry")
 
 
 class WireError(ValueError):
@@ -118,11 +121,33 @@ def recorded_key(run: str, agent: str) -> str:
 
 
 # --- stage messages ---------------------------------------------------------------------
+# version u8, stage u8, step i64, x f64, v f64 (26 bytes, little-endian), then the sender's
+# id in UTF-8 (it must match the key the record arrived on).
+STAGE_RECORD = struct.Struct("<BBqdd")
+_pack_stage, _unpack_stage = STAGE_RECORD.pack, STAGE_RECORD.unpack_from
+_HEAD = STAGE_RECORD.size
+
 
 def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes:
-    return msgpack.packb({"ver": VERSION, "id": agent, "step": step, "stage": stage,
-                          "x": x, "v": v})
+    return _pack_stage(VERSION, stage, step, x, v) + agent.encode()
 
+
+def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
+    if len(payload) <= _HEAD:
+        raise WireError("bad length")
+    ver, stage, step, x, v = _unpack_stage(payload)
+    if ver != VERSION:
+        raise WireError("bad version")
+    if payload[_HEAD:] != expected_sender.encode():
+        raise WireError("wrong sender")
+    if step < 0 or stage >= STAGES:
+        raise WireError("bad tag")
+    if x - x != 0.0 or v - v != 0.0:             # inf or nan (cheaper than math.isfinite)
+        raise WireError("non-finite value")
+    return StageValue(step, stage, x, v)
+
+
+# --- telemetry batches ------------------------------------------------------------------
 
 def _get(msg: dict, key: str, kind: type | tuple[type, ...]):
     value = msg.get(key)
@@ -144,25 +169,6 @@ def _unpack(payload: bytes) -> dict:
         raise WireError("bad version")
     return msg
 
-
-def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
-    msg = _unpack(payload)
-    if msg.get("id") != expected_sender:
-        raise WireError("wrong sender")
-    step, stage, x, v = msg.get("step"), msg.get("stage"), msg.get("x"), msg.get("v")
-    # Fast path: exact types as encode_stage writes them (the hot path of every agent).
-    if not (type(step) is int and type(stage) is int and type(x) is float
-            and type(v) is float):
-        step, stage = _get(msg, "step", int), _get(msg, "stage", int)
-        x, v = float(_get(msg, "x", (float, int))), float(_get(msg, "v", (float, int)))
-    if step < 0 or not 0 <= stage < STAGES:
-        raise WireError("bad tag")
-    if not (math.isfinite(x) and math.isfinite(v)):
-        raise WireError("non-finite value")
-    return StageValue(step, stage, x, v)
-
-
-# --- telemetry batches ------------------------------------------------------------------
 
 def _f64_bytes(values: array) -> bytes:
     if sys.byteorder == "big":

@@ -93,6 +93,7 @@ class Agent:
         self.resumed_from: int | None = None
         self._next_beat = 0.0
         self.caught_up_wall: float | None = None   # when a resumed agent was back in step
+        self.lockstep_cpu = 0.0          # CPU time of the lockstep thread (s)
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack) -> None:
@@ -197,17 +198,25 @@ class Agent:
             self.telemetry_pub.put(payload)
 
     def _lockstep(self) -> None:
-        """The lockstep loop (worker thread): drive the node until its last point."""
+        """The lockstep thread: drive the node until its last point; its CPU time is
+        reported in the result (lockstep_cpu_s)."""
+        cpu0 = time.thread_time()
+        try:
+            self._drive()
+        finally:
+            self.lockstep_cpu = time.thread_time() - cpu0
+
+    def _drive(self) -> None:
         node, me, rings = self.node, self.id, self._rings
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard if self.opts.drop_fraction > 0 else None
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
-        gap_fetched = -1
-        while not node.finished:
+        gap_fetched, final = -1, node.final
+        while node.tag <= final:
             value = outgoing()
             if value is not None:
-                put(encode(me, *value))
+                put(encode(me, value.step, value.stage, value.x, value.v))
             j = missing()
             while j is not None:
                 if self._catching_up:
@@ -239,10 +248,9 @@ class Agent:
                             gap_fetched = node.tag          # once per awaited tag: a flood
                             self._fetch(j, node.tag)        # of future tags costs one query
                 j = missing()
-            advance()
-            if node.batches_ready:
+            if advance():
                 self._publish_batches()
-            if every and node.tag % every == 0 and not node.finished:
+            if every and node.tag % every == 0 and node.tag <= final:
                 self._checkpoints.put((node.step, node.snapshot()))
 
     def _fetch(self, j: str, tag: int, count: int = wire.MAX_PER_QUERY) -> int:
@@ -388,7 +396,8 @@ class Agent:
              dropped=node.dropped, drop_reasons=node.drop_reasons,
              recovered=self.recovered, discarded=self._discard.count,
              resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
-             run_s=t_run, run_cpu_s=run_cpu, cpu_s=time.process_time() - cpu0,
+             run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
+             cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return EXIT_OK if released else EXIT_END_TIMEOUT
 
