@@ -39,3 +39,19 @@ def test_bench_help():
     out = subprocess.run([sys.executable, str(ROOT / "tools" / "bench.py"), "--help"],
                          capture_output=True, text=True, timeout=60)
     assert out.returncode == 0 and "--quick" in out.stdout
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (ROOT / ".git").exists(), reason="needs the git repository")
+def test_versus_runs_both_trees_and_removes_its_worktree():
+    worktrees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"],
+                               capture_output=True, text=True).stdout
+    out = subprocess.run([sys.executable, str(ROOT / "tools" / "versus.py"), "HEAD",
+                          "--reps", "1", "--t-end", "1", "--this-args", "--local-links tcp"],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    lines = out.stdout.splitlines()
+    assert sum(line.startswith(("old ", "new ")) for line in lines) == 2, out.stdout
+    assert "median of back-to-back ratios" in lines[-1], out.stdout
+    assert subprocess.run(["git", "-C", str(ROOT), "worktree", "list"],
+                          capture_output=True, text=True).stdout == worktrees
