@@ -138,7 +138,8 @@ def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
     ver, stage, step, x, v = _unpack_stage(payload)
     if ver != VERSION:
         raise WireError("bad version")
-    if payload[_HEAD:] != expected_sender.encode():
+    sender = expected_sender.encode()
+    if len(payload) != _HEAD + len(sender) or payload[_HEAD:] != sender:
         raise WireError("wrong sender")
     if step < 0 or stage >= STAGES:
         raise WireError("bad tag")
