@@ -1,13 +1,14 @@
-"""The floor: a ring of N Zenoh Python processes that only exchange small msgpack messages in
-lockstep (no mathematics, no recording), with agentd's session settings.
+"""The floor: a ring of N Zenoh Python processes that only exchange agentd's stage records in
+lockstep (no mathematics, no recording), with agentd's session settings and codec.
 
     python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|ring|ring-poll|queue|asyncio]
         [--express | --no-express] [--lowlatency] [--runtime RON|default] [--affinity]
         [--links unix|tcp] [--hub-routed]
 
-Process i listens to process i-1 only. In every round each process publishes {r, x} and waits
-for its neighbour's message of the same round. Prints one JSON line: agent-stage exchanges
-per second and CPU microseconds per agent-stage (all threads of the ring's processes).
+Process i listens to process i-1 only. In every round each process publishes a stage record
+(agentd.formats.wire, step = round) and waits for its neighbour's record of the same round.
+Prints one JSON line: agent-stage exchanges per second and CPU microseconds per agent-stage
+(all threads of the ring's processes).
 Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv), `ring` (Zenoh ring channel,
 blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop), `queue`
 (Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe).
@@ -31,9 +32,9 @@ import sys
 import tempfile
 import time
 
-import msgpack
 import zenoh
 
+from agentd.formats import wire
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.placement import ONE_WORKER
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -68,13 +69,14 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     pub = session.declare_publisher(f"floor/{run}/{i}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
     left = f"floor/{run}/{(i - 1) % n}"
+    me, sender = str(i), str((i - 1) % n)
     pending: set[int] = set()
     loop = asyncio.new_event_loop()
     wake: dict[str, asyncio.Future | None] = {"future": None}
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def deliver(payload: bytes) -> None:          # asyncio mode, on the loop
-        pending.add(msgpack.unpackb(payload)["r"])
+        pending.add(wire.decode_stage(payload, sender).step)
         future = wake["future"]
         if future is not None and not future.done():
             future.set_result(None)
@@ -93,7 +95,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
 
     def blocking() -> None:
         for r in range(rounds):
-            pub.put(msgpack.packb({"r": r, "x": 1.0}))
+            pub.put(wire.encode_stage(me, r, 0, 1.0, 0.0))
             while r not in pending:
                 if recv == "ring-poll":
                     sample = sub.try_recv()
@@ -102,12 +104,12 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
                     raw = sample.payload.to_bytes()
                 else:
                     raw = sub.recv().payload.to_bytes() if recv != "queue" else inbox.get()
-                pending.add(msgpack.unpackb(raw)["r"])
+                pending.add(wire.decode_stage(raw, sender).step)
             pending.discard(r)
 
     async def with_asyncio() -> None:
         for r in range(rounds):
-            pub.put(msgpack.packb({"r": r, "x": 1.0}))
+            pub.put(wire.encode_stage(me, r, 0, 1.0, 0.0))
             while r not in pending:
                 wake["future"] = loop.create_future()
                 await wake["future"]
