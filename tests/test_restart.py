@@ -152,3 +152,14 @@ def test_max_restarts_ends_the_run_with_a_clear_message(tmp_path):
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 3
     assert "agent 2 was killed by signal 9 after 0 restarts (max_restarts)" in err
+
+
+def test_a_child_is_hung_after_5_s_of_silence_but_has_the_start_timeout_to_say_its_first_line():
+    from agentd.runtime.launcher import HUNG_AFTER_S, Child
+
+    child = Child("observer", proc=None, heard=100.0)  # type: ignore[arg-type]  # no process
+    assert not child.hung(100.0 + 2 * HUNG_AFTER_S, start_grace=30.0)   # still starting
+    assert child.hung(100.0 + 30.5, start_grace=30.0)                  # never started
+    child.spoke = True
+    assert not child.hung(100.0 + HUNG_AFTER_S - 0.1, start_grace=30.0)
+    assert child.hung(100.0 + HUNG_AFTER_S + 0.1, start_grace=30.0)

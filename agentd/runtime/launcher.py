@@ -47,7 +47,9 @@ REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the othe
 # Exit codes a restart cannot mend: bad input, nobody at the start barrier, the end not
 # confirmed (its neighbours or the observer are gone).
 NOT_RESTARTED = (2, 3, 5)
-HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed
+HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed, once it
+                              # has spoken; before its first line it has start_timeout (a
+                              # restarted observer reads the recording so far first)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
 # Above this many local processes the children are clients of the hub (a Zenoh router)
@@ -92,7 +94,13 @@ class Child:
     events: list[dict] = field(default_factory=list)
     step: int = 0
     heard: float = 0.0                     # monotonic time of its last output line
+    spoke: bool = False                    # has output a line since it was (re)started
     restarts: int = 0
+
+    def hung(self, now: float, start_grace: float) -> bool:
+        """Silent for longer than a live child ever is (it reports every 0.5 s), or, before
+        its first line, for longer than a start-up may take."""
+        return now - self.heard > (HUNG_AFTER_S if self.spoke else start_grace)
 
 
 class Launcher:
@@ -128,7 +136,7 @@ class Launcher:
 
     async def _read_events(self, child: Child) -> None:
         async for line in lines(child.proc.stdout):
-            child.heard = time.monotonic()
+            child.heard, child.spoke = time.monotonic(), True
             try:
                 event = json.loads(line)
             except ValueError:
@@ -156,7 +164,7 @@ class Launcher:
                       "from its checkpoint")
             cmd = child.command if "--resume" in child.command else [*child.command,
                                                                       "--resume"]
-            child.command, child.heard = cmd, time.monotonic()
+            child.command, child.heard, child.spoke = cmd, time.monotonic(), False
             child.proc = await self._start(cmd)
         if code == 0 or self._stop.is_set():
             return
@@ -182,14 +190,16 @@ class Launcher:
 
     async def _watch_for_hangs(self) -> None:
         """With restart = on-failure: a child silent for HUNG_AFTER_S (stopped, deadlocked:
-        a live agent or observer reports every 0.5 s) is killed, and so restarted."""
+        a live agent or observer reports every 0.5 s) is killed, and so restarted; one that
+        has not spoken since it started gets the start timeout (start-up on a loaded machine,
+        a restarted observer reading the recording so far, can take longer than 5 s)."""
         if self.topo.settings.restart != "on-failure":
             return
         while True:
             await asyncio.sleep(0.5)
             now = time.monotonic()
             for c in self.children:
-                if c.proc.returncode is None and now - c.heard > HUNG_AFTER_S:
+                if c.proc.returncode is None and c.hung(now, self.opts.start_timeout):
                     self._say(f"launcher: {c.name} silent for {now - c.heard:.1f} s "
                               "(stopped or hung); killing it")
                     c.heard = now
