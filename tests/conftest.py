@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import subprocess
 import sys
 import time
@@ -48,6 +49,13 @@ def write_topology(tmp_path: Path):
         path.write_text(to_toml(data))
         return path
     return write
+
+
+def stage_record(ver: int = 2, stage: int = 0, step: int = 0, x: float = 0.0, v: float = 0.0,
+                 sender: bytes = b"1") -> bytes:
+    """A stage message laid out as README "Wire format" documents it (version 2), written
+    independently of agentd.formats.wire so that the tests check the layout too."""
+    return struct.pack("<BBqdd", ver, stage, step, x, v) + sender
 
 
 def agentd(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess:

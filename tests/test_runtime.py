@@ -23,7 +23,7 @@ from agentd.formats.topology import load, with_overrides
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-from conftest import FIRST, SECOND, agentd, launch, processes
+from conftest import FIRST, SECOND, agentd, launch, processes, stage_record
 
 pytestmark = pytest.mark.process
 
@@ -131,10 +131,6 @@ def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
     check = subprocess.run([sys.executable, "-m", "rerun", "rrd", "verify", str(rec)],
                            capture_output=True, text=True)
     assert check.returncode == 0, check.stderr
-
-
-def stage_record(ver=wire.VERSION, stage=0, step=0, x=1.0, v=0.0, sender=b"1") -> bytes:
-    return wire.STAGE_RECORD.pack(ver, stage, step, x, v) + sender
 
 
 MALFORMED_STAGE = [

@@ -8,6 +8,8 @@ import pytest
 from agentd.core.samples import COLUMNS, TelemetryBatch
 from agentd.formats import wire
 
+from conftest import stage_record
+
 
 def test_stage_round_trip_is_exact():
     x, v = 2.666666666666667, -1.2345678901234567e-300
@@ -22,28 +24,24 @@ def test_stage_message_is_the_documented_record():
     assert payload[26:] == b"a7"
 
 
-def record(ver=wire.VERSION, stage=0, step=0, x=0.0, v=0.0, sender=b"1") -> bytes:
-    return struct.pack("<BBqdd", ver, stage, step, x, v) + sender
-
-
 BAD_STAGE = [
     (b"", "bad length"),
     (b"\xc1garbage", "bad length"),
-    (record()[:26], "bad length"),                    # no sender id
-    (record()[:25], "bad length"),                    # cut inside the record
+    (stage_record()[:26], "bad length"),              # no sender id
+    (stage_record()[:25], "bad length"),              # cut inside the record
     (msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": 0.0, "v": 0.0}),
      "bad version"),                                  # a version-1 peer's map
-    (record(ver=1), "bad version"),
-    (record(ver=0), "bad version"),
-    (record(sender=b"2"), "wrong sender"),
-    (record(sender=b"11"), "wrong sender"),
-    (record(sender=b"1\x00"), "wrong sender"),
-    (record(stage=4), "bad tag"),
-    (record(stage=255), "bad tag"),
-    (record(step=-1), "bad tag"),
-    (record(x=math.nan), "non-finite value"),
-    (record(v=math.inf), "non-finite value"),
-    (record(x=-math.inf), "non-finite value"),
+    (stage_record(ver=1), "bad version"),
+    (stage_record(ver=0), "bad version"),
+    (stage_record(sender=b"2"), "wrong sender"),
+    (stage_record(sender=b"11"), "wrong sender"),
+    (stage_record(sender=b"1\x00"), "wrong sender"),
+    (stage_record(stage=4), "bad tag"),
+    (stage_record(stage=255), "bad tag"),
+    (stage_record(step=-1), "bad tag"),
+    (stage_record(x=math.nan), "non-finite value"),
+    (stage_record(v=math.inf), "non-finite value"),
+    (stage_record(x=-math.inf), "non-finite value"),
 ]
 
 
