@@ -25,6 +25,8 @@ import sys
 import tempfile
 from pathlib import Path
 
+from agentd.core.schedule import exchanges_per_run
+
 ROOT = Path(__file__).resolve().parent.parent
 
 
@@ -41,7 +43,9 @@ def run(tree: Path, topology: str, t_end: str, args: list[str]) -> dict:
                              f"{proc.stderr[-2000:]}")
         data = json.loads(out.read_text())
     agents = data["agents"].values()
-    stages = data["summary"]["steps"] * (1 if "hold" in args else 4) + 1
+    # The run's coupling as it ran (older commits' JSON lacks it: then what was asked for).
+    coupling = data.get("run", {}).get("coupling") or ("hold" if "hold" in args else "exact")
+    stages = exchanges_per_run(data["summary"]["steps"], coupling)
     run_s = max(a["run_s"] for a in agents)
     return {"agent_stages_per_s": len(agents) * stages / run_s,
             "cpu_us_per_agent_stage": 1e6 * sum(a["run_cpu_s"] for a in agents)
