@@ -61,8 +61,8 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     if opts.affinity:
         cpus = sorted(os.sched_getaffinity(0))
         os.sched_setaffinity(0, {cpus[i % len(cpus)]})
-    listen = (f"unixsock-stream/{opts.unix}/m{i}.sock",) if opts.unix and not opts.hub_routed \
-        else ()
+    listen = (f"unixsock-stream/{opts.unix_dir}/m{i}.sock",) \
+        if opts.unix_dir and not opts.hub_routed else ()
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
                                           mode="client" if opts.hub_routed else "peer",
                                           tuning=tuning(opts)))
@@ -226,7 +226,6 @@ def parser() -> argparse.ArgumentParser:
 def main() -> None:
     a = parser().parse_args()
     if a.member is not None:
-        a.unix = a.unix_dir
         print(json.dumps(member(a.run, a.member, a.agents, a.rounds, a.connect, a.recv, a)))
     else:
         print(json.dumps(ring(a.agents, a.rounds, a.recv, a)))
