@@ -157,3 +157,28 @@ def test_a_regressor_too_nested_for_the_compiler_keeps_the_closures():
 def struct_bits(value: float) -> bytes:
     import struct
     return struct.pack("<d", value)
+
+
+@pytest.mark.parametrize("text", ["1if x else 2", "2or x", "0x1for"])
+def test_texts_python_warns_about_give_no_warning(text):
+    """Python's compiler warns about these on stderr ("invalid decimal literal"); agentd
+    reports a topology's problems as its own one-line errors, and nothing else."""
+    import warnings
+    with warnings.catch_warnings(record=True) as seen:
+        warnings.simplefilter("always")
+        try:
+            compile_vector([text], ("x",))
+        except ExpressionError:
+            pass
+    assert [str(w.message) for w in seen] == []
+
+
+def test_a_topology_with_such_a_text_gets_one_error_line(write_topology, tmp_path):
+    from conftest import FIRST, agentd, shipped
+    doc = shipped(FIRST)
+    doc["agents"][2]["plant"]["phi"] = ["0.5*x**2 + 1if x else 2"]
+    done = agentd("check", write_topology(doc))
+    assert done.returncode == 2
+    assert done.stderr.splitlines() == [line for line in done.stderr.splitlines()
+                                        if line.startswith("error: ")], done.stderr
+    assert "IfExp is not allowed" in done.stderr

@@ -12,7 +12,8 @@ from conftest import ROOT
 PACKAGE = ROOT / "agentd"
 PURE_STDLIB = {"__future__", "math", "cmath", "dataclasses", "typing", "itertools",
                "functools", "collections", "array", "ast", "random", "operator", "bisect", "types",
-               "heapq", "enum", "numbers", "fractions", "decimal", "copy", "re", "string"}
+               "heapq", "enum", "numbers", "fractions", "decimal", "copy", "re", "string",
+               "warnings"}
 ALLOWED = {
     "core": PURE_STDLIB | {"numpy", "agentd.core"},
     "formats": None,     # anything but the runtime

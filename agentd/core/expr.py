@@ -17,6 +17,7 @@ from __future__ import annotations
 import ast
 import math
 import types
+import warnings
 from collections.abc import Callable, Sequence
 
 MAX_LENGTH = 1000
@@ -56,6 +57,15 @@ class ExpressionError(ValueError):
     """An expression that is not in the whitelist; the message says why."""
 
 
+def _parse(text: str) -> ast.Expression:
+    """The expression's syntax tree. Python's compiler warns about some accepted texts
+    (`1if x else 2`: "invalid decimal literal") on stderr; a topology's problems are
+    reported as agentd's own one-line errors, so its warnings are not printed."""
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", SyntaxWarning)
+        return ast.parse(text.strip(), mode="eval")
+
+
 def _pow(a: float, b: float) -> float:
     return math.pow(a, b)
 
@@ -92,7 +102,7 @@ def compile_expression(text: str, variables: Sequence[str], backend: str = "math
     if len(text) > MAX_LENGTH:
         raise ExpressionError(f"longer than {MAX_LENGTH} characters")
     try:
-        tree = ast.parse(text.strip(), mode="eval")
+        tree = _parse(text)
     except SyntaxError as exc:
         raise ExpressionError(f"syntax error: {exc.msg}") from None
     except (RecursionError, MemoryError, ValueError):
@@ -192,7 +202,7 @@ def _generated(texts: Sequence[str], variables: Sequence[str]
         raise ExpressionError(f"{type(node).__name__} is not allowed")  # checked before
 
     try:
-        body = ", ".join(source(ast.parse(t.strip(), mode="eval").body) for t in texts)
+        body = ", ".join(source(_parse(t).body) for t in texts)
         unpack = "".join(f"    {slot} = vals[{k}]\n" for k, slot in enumerate(slots.values()))
         code = compile(f"def phi(vals):\n{unpack}    return [{body}]\n", "<regressor>",
                        "exec")
