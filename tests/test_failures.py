@@ -183,6 +183,8 @@ def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
         time.sleep(0.1)
     kids = children_with(proc.pid, run_id)
     assert len(kids) == 5
+    kids += children_with(proc.pid, "agentd.runtime.zygote")   # it goes with the launcher
+    assert len(kids) == 6
     # Kill once the agents are past a few telemetry batches (the launcher's progress lines),
     # not after a fixed sleep: start-up time differs from machine to machine.
     while progress_step(err_path) < 300 and time.monotonic() < deadline:

@@ -30,6 +30,7 @@ import shutil
 import subprocess
 import sys
 import tempfile
+import threading
 import time
 
 import zenoh
@@ -85,11 +86,28 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
         sub = session.declare_subscriber(left, zenoh.handlers.FifoChannel(1 << 14))
     elif recv in ("ring", "ring-poll"):
         sub = session.declare_subscriber(left, zenoh.handlers.RingChannel(1 << 10))
+    elif recv == "direct":
+        sub = session.declare_subscriber(
+            left, zenoh.handlers.Callback(lambda s: on_zenoh_thread(s.payload.to_bytes()),
+                                          indirect=False))
     elif recv == "queue":
         sub = session.declare_subscriber(left, lambda s: inbox.put(s.payload.to_bytes()))
     else:
         sub = session.declare_subscriber(
             left, lambda s: loop.call_soon_threadsafe(deliver, s.payload.to_bytes()))
+    direct = {"next": 0, "lock": threading.Lock(), "done": threading.Event()}
+
+    def on_zenoh_thread(raw: bytes) -> None:      # direct mode: the round on Zenoh's thread
+        with direct["lock"]:
+            pending.add(wire.decode_stage(raw, sender).step)
+            while direct["next"] in pending and not direct["done"].is_set():
+                pending.discard(direct["next"])
+                direct["next"] += 1
+                if direct["next"] == rounds:
+                    direct["done"].set()
+                else:
+                    pub.put(wire.encode_stage(me, direct["next"], 0, 1.0, 0.0))
+
     token = session.liveliness().declare_token(f"floor/{run}/ready/{i}")
     wait_for_members(session, run, n)
 
@@ -118,6 +136,9 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     cpu0, t0 = time.process_time(), time.perf_counter()
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
+    elif recv == "direct":
+        pub.put(wire.encode_stage(me, 0, 0, 1.0, 0.0))
+        direct["done"].wait()
     else:
         blocking()
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
@@ -202,7 +223,7 @@ def parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--agents", type=int, default=4)
     p.add_argument("--rounds", type=int, default=20000)
-    p.add_argument("--recv", choices=["fifo", "ring", "ring-poll", "queue", "asyncio"],
+    p.add_argument("--recv", choices=["fifo", "ring", "ring-poll", "queue", "asyncio", "direct"],
                    default="ring")
     p.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
                    help="express publisher (agentd's stage publisher is not)")

@@ -167,6 +167,10 @@ def _parser() -> argparse.ArgumentParser:
                     help="links between this host's processes: Unix sockets in a private "
                          "directory (default; no other local user can join) or loopback "
                          "TCP")
+    sp.add_argument("--spawn", choices=("fork", "exec"), default="fork",
+                    help="start this host's processes as forks of one pre-imported process "
+                         "(default: skips each child's imports) or each with its own "
+                         "Python interpreter")
     sp.add_argument("--pin-cpus", action="store_true",
                     help="pin each process to one CPU, round robin (measured slower for "
                          "agentd on 2 cores: BENCHMARKS.md)")
@@ -379,6 +383,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet, resume=args.resume,
                                   pin_cpus=args.pin_cpus, local_links=args.local_links,
+                                  spawn=args.spawn,
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)
     return launcher.main(topo, opts, net)

@@ -38,6 +38,7 @@ from agentd.runtime.lifecycle import PARENT_ENV
 from agentd.runtime.placement import child_environment
 from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
+from agentd.runtime.zygote import ForkedProcess, Zygote
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
 STOP_GRACE_S = 5.0
@@ -84,12 +85,13 @@ class LaunchOptions:
     error_estimate: Callable[[], dict | None] | None = None   # a centralised side run
     pin_cpus: bool = False                 # each child on one CPU, round robin (placement)
     local_links: str = "unix"              # this host's links: "unix" sockets or loopback "tcp"
+    spawn: str = "fork"                    # children forked from a zygote, or "exec"
 
 
 @dataclass
 class Child:
     name: str
-    proc: asyncio.subprocess.Process
+    proc: asyncio.subprocess.Process | ForkedProcess
     command: list[str] = field(default_factory=list)
     events: list[dict] = field(default_factory=list)
     step: int = 0
@@ -111,6 +113,7 @@ class Launcher:
         self.interrupted = False
         self._stop = asyncio.Event()
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
+        self._zygote: Zygote | None = None       # forks the children (--spawn fork)
 
     def _command(self, role: str, *extra: str, link: str) -> list[str]:
         """A child's command line; `link` names its own Unix socket (peer mesh only)."""
@@ -120,14 +123,22 @@ class Launcher:
                 "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
                 *self.opts.child_args, *self.child_net.to_args(), *own, *extra]
 
-    async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process:
+    async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process | ForkedProcess:
         index = next((k for k, c in enumerate(self.children) if c.command == cmd),
                      len(self.children))               # a restarted child keeps its CPU
+        env = {**os.environ, PARENT_ENV: str(os.getpid()),
+               **child_environment(index, self.opts.pin_cpus)}
+        if self._zygote is not None:
+            try:
+                return await self._zygote.spawn(cmd[3:], env)
+            except OSError as exc:
+                self._say(f"launcher: cannot fork from the zygote ({exc}); starting "
+                          "children with exec")
+                zygote, self._zygote = self._zygote, None
+                await zygote.close()
         return await asyncio.create_subprocess_exec(
             *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
-            stdin=asyncio.subprocess.DEVNULL, start_new_session=True,
-            env={**os.environ, PARENT_ENV: str(os.getpid()),
-                 **child_environment(index, self.opts.pin_cpus)})
+            stdin=asyncio.subprocess.DEVNULL, start_new_session=True, env=env)
 
     async def _spawn(self, name: str, cmd: list[str]) -> None:
         if self.opts.resume:
@@ -275,6 +286,8 @@ class Launcher:
         progress = asyncio.create_task(self._progress())
         hangs = asyncio.create_task(self._watch_for_hangs())
         try:
+            if self.opts.spawn == "fork":
+                self._zygote = await Zygote.start({**os.environ, PARENT_ENV: str(os.getpid())})
             if self.net.is_lan:
                 clash = await self._already_running(hub)
                 if clash:
@@ -305,6 +318,8 @@ class Launcher:
             hangs.cancel()
             if any(c.proc.returncode is None for c in self.children):
                 await self._terminate()
+            if self._zygote is not None:
+                await self._zygote.close()
             hub.close()
             self._remove_private_dir()
         if sys.stderr.isatty() and not self.opts.quiet:

@@ -1,0 +1,70 @@
+"""Children forked from the launcher's zygote (`launch --spawn fork`, the default) against
+children started with exec: the same processes as far as anyone can tell (the launcher's
+own children, `python -m agentd ROLE ...` command lines), the same results bit for bit,
+and a run that does not depend on the zygote once its children are started."""
+
+from __future__ import annotations
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+from agentd.core.reference import simulate
+from agentd.formats.topology import load, with_overrides
+
+from conftest import FIRST, launch, processes
+
+pytestmark = pytest.mark.process
+
+
+def test_spawn_fork_and_exec_give_the_same_bits_and_the_same_results_as_the_reference(
+        tmp_path):
+    topo = with_overrides(load(FIRST), t_end=3.0)
+    reference = simulate(topo)
+    finals = {}
+    for spawn in ("fork", "exec"):
+        (tmp_path / spawn).mkdir()
+        result, data = launch(FIRST, tmp_path / spawn, "--t-end", "3", "--spawn", spawn)
+        assert result.returncode == 1, result.stderr          # not at consensus at t = 3
+        assert "Traceback" not in result.stderr
+        finals[spawn] = {a: data["agents"][a]["state"] for a in data["agents"]}
+    assert finals["fork"] == finals["exec"]
+    assert finals["fork"] == {a.id: reference.final_state[a.id] for a in topo.agents}
+
+
+def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_path):
+    run_id = f"zygote-{os.getpid()}"
+    out = tmp_path / "result.json"
+    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
+                             "--t-end", "40", "--run-id", run_id, "--json", str(out),
+                             "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 60
+        while len(processes(run_id, proc.pid)) < 4 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        agents = processes(run_id, proc.pid)
+        zygotes = processes("agentd.runtime.zygote", proc.pid)
+        assert len(agents) == 4 and len(zygotes) == 1
+        for pid in agents:                      # what ps shows: the child's own command
+            argv = Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")
+            assert argv[1:4] == [b"-m", b"agentd", b"agent"], argv
+            assert b"--id" in argv
+        os.kill(zygotes[0], signal.SIGKILL)     # the children do not depend on it
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 1, err          # not yet at consensus at t = 40, as always
+    assert "Traceback" not in err
+    data = json.loads(out.read_text())
+    reference = simulate(with_overrides(load(FIRST), t_end=40.0))
+    for a, final in reference.final_state.items():
+        assert data["agents"][a]["state"] == final, a
