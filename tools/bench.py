@@ -79,6 +79,8 @@ LEVERS = [("agentd's configuration (Zenoh's threads, ring channel, batched, Unix
           ("each process pinned to one CPU (agentd: --pin-cpus)", ["--affinity"]),
           ("publisher express (no batching)", ["--express"]),
           ("FIFO channel instead of ring", ["--recv", "fifo"]),
+          ("the round in a callback on Zenoh's receive thread (no handoff to Python's)",
+           ["--recv", "direct", "--timeout", "60"]),
           ("receive by polling (try_recv loop)", ["--recv", "ring-poll"]),
           ("loopback TCP links instead of Unix sockets", ["--links", "tcp"]),
           ("clients of one router instead of a peer mesh", ["--hub-routed"]),

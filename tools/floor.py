@@ -1,9 +1,9 @@
 """The floor: a ring of N Zenoh Python processes that only exchange agentd's stage records in
 lockstep (no mathematics, no recording), with agentd's session settings and codec.
 
-    python tools/floor.py --agents 4 --rounds 20000 [--recv fifo|ring|ring-poll|queue|asyncio]
-        [--express | --no-express] [--lowlatency] [--runtime RON|default] [--affinity]
-        [--links unix|tcp] [--hub-routed]
+    python tools/floor.py --agents 4 --rounds 20000
+        [--recv fifo|ring|ring-poll|queue|asyncio|direct] [--express | --no-express]
+        [--lowlatency] [--runtime RON|default] [--affinity] [--links unix|tcp] [--hub-routed]
 
 Process i listens to process i-1 only. In every round each process publishes a stage record
 (agentd.formats.wire, step = round) and waits for its neighbour's record of the same round.
@@ -11,7 +11,9 @@ Prints one JSON line: agent-stage exchanges per second and CPU microseconds per 
 (all threads of the ring's processes).
 Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv), `ring` (Zenoh ring channel,
 blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop), `queue`
-(Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe).
+(Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe), `direct`
+(the whole round in a callback on Zenoh's receive thread, `indirect=False`: no handoff to a
+Python thread; the publish happens on Zenoh's thread).
 Process configurations (issue #12's levers): publisher `--express`, Zenoh's low-latency
 transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
 one CPU per member (`--affinity`), loopback TCP links instead of Unix sockets
