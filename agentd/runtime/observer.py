@@ -19,7 +19,7 @@ import zenoh
 
 from agentd.core.samples import batch_count, batch_index
 from agentd.core.spec import Topology
-from agentd.formats import recording, rrd, wire
+from agentd.formats import wire
 from agentd.runtime.lifecycle import emit, run_process, say
 from agentd.runtime.presence import Presence
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -62,6 +62,7 @@ class Observer:
         self.tokens: list = []
         self.asked = 0
         self._replies: list = []              # (deadline, reply channel) of history queries
+        self.rec = None                       # the Rerun stream, once open
 
     def _on_batch(self, payload: bytes) -> None:
         try:
@@ -82,7 +83,7 @@ class Observer:
             c = batch.columns
             rec.final_state = {"x": c["x"][-1], "v": c["v"][-1], "zeta": c["zeta"][-1],
                                "theta_hat": list(batch.theta_hat[-batch.n_params:])}
-        self.scalars += recording.log_batch(self.rec, self.topo, batch, self.present)
+        self.scalars += self._layout.log_batch(self.rec, self.topo, batch, self.present)
         self._confirm(batch.agent)
 
     def _confirm(self, agent_id: str) -> None:
@@ -176,7 +177,6 @@ class Observer:
     async def run(self) -> int:
         run = self.opts.run_id
         t0 = time.perf_counter()
-        self.rec = recording.open_recording(self._open_segment(), self.topo, run)
         try:
             with contextlib.ExitStack() as stack:
                 self.session = open_session(self.net)
@@ -189,8 +189,13 @@ class Observer:
                 presence = Presence(self.session, keys, self._on_change)
                 stack.callback(presence.close)
                 stack.callback(lambda: [t.undeclare() for t in self.tokens])
+                # Alive before the recording is open: importing Rerun takes ~0.5 s, which
+                # the agents would otherwise spend waiting at their start barrier. What
+                # they publish meanwhile waits in the ring channel (RING_CAPACITY batches;
+                # anything beyond is asked for again from their history).
                 self.tokens.append(self.session.liveliness().declare_token(
                     wire.observer_alive_key(run)))
+                self._open_recording()
                 for agent_id in self.agents:        # complete in earlier segments already
                     self._confirm(agent_id)
                 async with asyncio.TaskGroup() as tg:
@@ -201,19 +206,27 @@ class Observer:
                         ticker.cancel()
                 self._drain()
         finally:
-            self.rec.flush()
-            self.rec.disconnect()
-            self._merge_segments()
+            if self.rec is not None:
+                self.rec.flush()
+                self.rec.disconnect()
+                self._merge_segments()
             self._report(time.perf_counter() - t0)
         complete = all(r.confirmed for r in self.agents.values())
         if not complete:
             say(f"observer: recording incomplete: {self._missing()}")
         return EXIT_OK if complete else EXIT_INCOMPLETE
 
+    def _open_recording(self) -> None:
+        from agentd.formats import recording  # imports Rerun (see run())
+        self._layout = recording
+        self.rec = recording.open_recording(self._open_segment(), self.topo,
+                                            self.opts.run_id)
+
     def _open_segment(self) -> str:
         """The file this observer writes: segment k of the recording. A restarted observer
         reads the earlier segments and from then on writes only the (entity, step) rows
         they lack, so the merged recording holds every row exactly once."""
+        from agentd.formats import rrd
         path = self.opts.path
         earlier = rrd.segments(path)
         self.present: dict[str, set[int]] = {}
@@ -232,7 +245,8 @@ class Observer:
         size = self.topo.settings.telemetry_batch
         n_steps = self.topo.settings.n_steps
         for agent_id, rec in self.agents.items():
-            entities = [*recording.signal_paths(self.topo, agent_id), f"dropped/{agent_id}"]
+            entities = [*self._layout.signal_paths(self.topo, agent_id),
+                        f"dropped/{agent_id}"]
             for k in range(self.expected):
                 wanted = range(k * size, min((k + 1) * size, n_steps + 1))
                 if all(self.present.get(e, set()).issuperset(wanted) for e in entities):
@@ -242,6 +256,7 @@ class Observer:
     def _merge_segments(self) -> None:
         """Merge and compact the segments into the recording's own path; on failure the
         segments stay, and agentd.formats.rrd.read reads them."""
+        from agentd.formats import rrd
         why = rrd.compact(rrd.segments(self.opts.path), self.opts.path, MERGE_TIMEOUT_S)
         if why is not None:
             say(f"observer: could not merge the recording's segments ({why}); they stay")
