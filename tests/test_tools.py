@@ -1,5 +1,6 @@
 """The benchmark tools run (their figures are for BENCHMARKS.md, not checked here)."""
 
+import json
 import subprocess
 import sys
 import time
@@ -55,3 +56,24 @@ def test_versus_runs_both_trees_and_removes_its_worktree():
     assert "median of back-to-back ratios" in lines[-1], out.stdout
     assert subprocess.run(["git", "-C", str(ROOT), "worktree", "list"],
                           capture_output=True, text=True).stdout == worktrees
+
+
+def test_cpu_by_thread_sees_a_busy_thread_and_an_idle_one():
+    tool = str(ROOT / "tools" / "cpu_by_thread.py")
+    busy = ("import threading, time\n"
+            "def spin():\n"
+            "    end = time.monotonic() + 2.5\n"
+            "    while time.monotonic() < end: pass\n"
+            "t = threading.Thread(target=spin); t.start(); time.sleep(2.5); t.join()\n")
+    out = subprocess.run([sys.executable, tool, "--after", "0.5", "--for", "1.5", "--json",
+                          "--", sys.executable, "-c", busy],
+                         capture_output=True, text=True, timeout=60)
+    assert out.returncode == 0, out.stderr
+    result = json.loads(out.stdout)
+    shares = result["cpu_share"]
+    top = max(shares, key=shares.get)
+    assert "python" in top and shares[top] > 0.5, shares      # the spinning thread
+    assert result["total"] < 1.3                                # one busy thread, one asleep
+    idle = subprocess.run([sys.executable, tool, "--after", "0.2", "--for", "1", "--json",
+                           "--", "sleep", "2"], capture_output=True, text=True, timeout=60)
+    assert json.loads(idle.stdout)["total"] < 0.1
