@@ -5,6 +5,7 @@ and a run that does not depend on the zygote once its children are started."""
 
 from __future__ import annotations
 
+import asyncio
 import json
 import os
 import signal
@@ -68,3 +69,28 @@ def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_p
     reference = simulate(with_overrides(load(FIRST), t_end=40.0))
     for a, final in reference.final_state.items():
         assert data["agents"][a]["state"] == final, a
+
+
+def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_is_gone():
+    from agentd.runtime.zygote import Zygote
+
+    async def scenario() -> None:
+        env = {**os.environ, "AGENTD_PARENT_PID": str(os.getpid())}
+        zygote = await Zygote.start(env)
+        assert zygote is not None
+        try:
+            child = await zygote.spawn(["check", str(FIRST)], env)
+            out, err = await asyncio.gather(child.stdout.read(), child.stderr.read())
+            assert await child.wait() == 0 and child.returncode == 0, err
+            assert out.decode().startswith(f"{FIRST}: OK: psillakis-case-1"), out
+            bad = await zygote.spawn(["check", str(FIRST) + ".missing"], env)
+            _, err = await asyncio.gather(bad.stdout.read(), bad.stderr.read())
+            assert await bad.wait() == 2 and b"error:" in err     # bad input: exit 2
+            zygote._proc.kill()
+            await zygote._proc.wait()
+            with pytest.raises(OSError):
+                await zygote.spawn(["check", str(FIRST)], env)
+        finally:
+            await zygote.close()
+
+    asyncio.run(scenario())

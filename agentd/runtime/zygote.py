@@ -50,10 +50,17 @@ def serve(sock: socket.socket) -> None:
         if len(fds) != 2:
             for fd in fds:
                 os.close(fd)
+            sock.send(b'{"error": "a request needs two file descriptors"}')
             continue
         request = json.loads(data)
         pid_r, pid_w = os.pipe()
-        middle = os.fork()
+        try:
+            middle = os.fork()
+        except OSError as exc:                      # e.g. the user's process limit
+            for fd in (*fds, pid_r, pid_w):
+                os.close(fd)
+            sock.send(json.dumps({"error": f"fork: {exc}"}).encode())
+            continue
         if middle == 0:                             # the intermediate: fork and leave
             try:
                 os.close(pid_r)
@@ -71,7 +78,8 @@ def serve(sock: socket.socket) -> None:
         with os.fdopen(pid_r, "rb") as reader:
             text = reader.read()
         os.waitpid(middle, 0)
-        sock.send(json.dumps({"spawned": int(text) if text else None}).encode())
+        sock.send(json.dumps({"spawned": int(text)} if text else {"error": "fork failed"})
+                  .encode())
 
 
 def _child(sock: socket.socket, fds: list[int], argv: list[str], env: dict[str, str],
@@ -214,13 +222,14 @@ class Zygote:
                 socket.send_fds(self._sock, [json.dumps({"argv": argv, "env": env}).encode()],
                                 [out_w, err_w])
                 reply = await loop.sock_recv(self._sock, 4096)
-                pid = json.loads(reply).get("spawned") if reply else None
+                message = json.loads(reply) if reply else {}
+                pid = message.get("spawned")
                 if not isinstance(pid, int):
-                    raise OSError("the zygote is gone")
-            except (OSError, ValueError):
+                    raise OSError(message.get("error", "the zygote is gone"))
+            except (OSError, ValueError) as exc:
                 os.close(out_r)
                 os.close(err_r)
-                raise OSError("the zygote is gone") from None
+                raise OSError(str(exc) or "the zygote is gone") from None
             finally:
                 os.close(out_w)
                 os.close(err_w)
@@ -243,4 +252,8 @@ class Zygote:
 
 
 if __name__ == "__main__":
-    main()
+    try:
+        main()
+    except Exception as exc:   # the launcher falls back to exec; one line, no traceback
+        print(f"agentd zygote: {type(exc).__name__}: {exc}", file=sys.stderr)
+        sys.exit(1)
