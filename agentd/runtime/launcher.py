@@ -2,7 +2,8 @@
 a run that lives on one host of a LAN.
 
 It opens a Zenoh "hub" session listening on a free 127.0.0.1 port, the rendezvous every
-child connects to, starts the children in their own process groups, relays their progress,
+child connects to, starts the children in their own process groups (forked from a
+pre-imported zygote, agentd.runtime.zygote, unless --spawn exec), relays their progress,
 stops all of them when one fails or on Ctrl-C, and prints the summary. Children report JSON
 lines on stdout; their stderr is shown prefixed.
 
@@ -128,7 +129,7 @@ class Launcher:
                      len(self.children))               # a restarted child keeps its CPU
         env = {**os.environ, PARENT_ENV: str(os.getpid()),
                **child_environment(index, self.opts.pin_cpus)}
-        if self._zygote is not None:
+        if self._zygote is not None and cmd[:3] == [sys.executable, "-m", "agentd"]:
             try:
                 return await self._zygote.spawn(cmd[3:], env)
             except OSError as exc:
@@ -287,7 +288,12 @@ class Launcher:
         hangs = asyncio.create_task(self._watch_for_hangs())
         try:
             if self.opts.spawn == "fork":
-                self._zygote = await Zygote.start({**os.environ, PARENT_ENV: str(os.getpid())})
+                try:
+                    self._zygote = await Zygote.start({**os.environ,
+                                                       PARENT_ENV: str(os.getpid())})
+                except OSError as exc:
+                    self._say(f"launcher: cannot start the zygote ({exc}); starting "
+                              "children with exec")
             if self.net.is_lan:
                 clash = await self._already_running(hub)
                 if clash:
