@@ -77,3 +77,8 @@ def test_cpu_by_thread_sees_a_busy_thread_and_an_idle_one():
     idle = subprocess.run([sys.executable, tool, "--after", "0.2", "--for", "1", "--json",
                            "--", "sleep", "2"], capture_output=True, text=True, timeout=60)
     assert json.loads(idle.stdout)["total"] < 0.1
+    assert json.loads(idle.stdout)["ended"] == 0
+    short = subprocess.run([sys.executable, tool, "--after", "0.2", "--for", "1", "--json",
+                            "--", sys.executable, "-c", "import time; time.sleep(0.6)"],
+                           capture_output=True, text=True, timeout=60)
+    assert json.loads(short.stdout)["ended"] == 1         # said, not silently left out

@@ -5,7 +5,9 @@
 e.g. `python tools/cpu_by_thread.py --after 3 --for 6 -- agentd launch
 topologies/psillakis-first-order.toml`: starts COMMAND, samples the CPU time (user +
 system) of every thread of it and of its descendants at --after seconds and again --for
-seconds later, and prints the difference as a share of one CPU, summed by process role
+seconds later (the window must end before the command does: a process that ends inside it
+is not fully counted, and this is said), and prints the difference as a share of one CPU, summed by
+process role
 (`agent`, `observer`, `launch`, `zygote`, or the program's name) and thread name (Zenoh's
 `rx`/`tx`/`net`/`acc`/`app` runtimes, `python3` for Python's threads). The command then
 runs to its end; its output is discarded. This is the profile behind BENCHMARKS.md's
@@ -54,12 +56,16 @@ def role(pid: int) -> str:
     return os.path.basename(words[0]) if words and words[0] else "?"
 
 
-def sample(root: int) -> dict[tuple[int, str, int, str], float]:
-    """CPU seconds per (pid, role, tid, thread name)."""
-    out = {}
+def sample(root: int, roles: dict[int, str]
+           ) -> tuple[dict[tuple[int, str, int, str], float], set[int]]:
+    """CPU seconds per (pid, role, tid, thread name), and the pids that have exited (not yet
+    reaped). `roles` remembers each pid's role: an exited process has no command line."""
+    out, exited = {}, set()
     for pid in descendants(root):
         try:
-            who = role(pid)
+            if open(f"/proc/{pid}/stat").read().rsplit(")", 1)[1].split()[0] == "Z":
+                exited.add(pid)
+            who = roles.setdefault(pid, role(pid))
             for tid in os.listdir(f"/proc/{pid}/task"):
                 stat = open(f"/proc/{pid}/task/{tid}/stat").read()
                 name = re.sub(r"-\d+$", "", stat[stat.index("(") + 1:stat.rindex(")")])
@@ -67,16 +73,17 @@ def sample(root: int) -> dict[tuple[int, str, int, str], float]:
                 out[(pid, who, int(tid), name)] = (int(fields[11]) + int(fields[12])) / TICK
         except (OSError, ValueError):
             continue
-    return out
+    return out, exited
 
 
 def profile(command: list[str], after: float, span: float) -> dict:
     proc = subprocess.Popen(command, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    roles: dict[int, str] = {}
     try:
         time.sleep(after)
-        first, t0 = sample(proc.pid), time.monotonic()
+        (first, _), t0 = sample(proc.pid, roles), time.monotonic()
         time.sleep(span)
-        second, elapsed = sample(proc.pid), time.monotonic() - t0
+        (second, exited), elapsed = sample(proc.pid, roles), time.monotonic() - t0
         proc.wait()
     finally:
         if proc.poll() is None:
@@ -85,8 +92,11 @@ def profile(command: list[str], after: float, span: float) -> dict:
     shares: dict[str, float] = collections.defaultdict(float)
     for key, cpu in second.items():
         shares[f"{key[1]} {key[3]}"] += (cpu - first.get(key, 0.0)) / elapsed
+    # Ended inside the window: gone (its CPU since the first sample is lost) or exited and
+    # not yet reaped (counted, but it did not run the whole window).
+    ended = len(({k[0] for k in first} - {k[0] for k in second}) | exited)
     return {"seconds": elapsed, "cpu_share": dict(sorted(shares.items(), key=lambda kv: -kv[1])),
-            "total": sum(shares.values()), "exit": proc.returncode}
+            "total": sum(shares.values()), "ended": ended, "exit": proc.returncode}
 
 
 def main() -> None:
@@ -108,6 +118,9 @@ def main() -> None:
             print(f"{name:<28} {100 * share:6.1f} % of a CPU")
     print(f"{'total':<28} {100 * result['total']:6.1f} % of a CPU over "
           f"{result['seconds']:.1f} s")
+    if result["ended"]:
+        print(f"{result['ended']} process(es) ended inside the window: the figures above "
+              "miss some of their CPU (end the window before the command ends)")
 
 
 if __name__ == "__main__":
