@@ -204,10 +204,6 @@ class AgentNode:
             self.advance()
         return out
 
-    @property
-    def batches_ready(self) -> bool:
-        return bool(self._batches)
-
     def take_batches(self) -> list[TelemetryBatch]:
         batches, self._batches = self._batches, []
         return batches
