@@ -71,8 +71,11 @@ def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_p
         assert data["agents"][a]["state"] == final, a
 
 
-def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_is_gone():
+def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_is_gone(
+        monkeypatch):
+    from agentd.runtime import zygote as zygote_module
     from agentd.runtime.zygote import Zygote
+    monkeypatch.setattr(zygote_module, "SPAWN_TIMEOUT_S", 1.0)
 
     async def scenario() -> None:
         env = {**os.environ, "AGENTD_PARENT_PID": str(os.getpid())}
@@ -86,9 +89,11 @@ def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_i
             bad = await zygote.spawn(["check", str(FIRST) + ".missing"], env)
             _, err = await asyncio.gather(bad.stdout.read(), bad.stderr.read())
             assert await bad.wait() == 2 and b"error:" in err     # bad input: exit 2
-            zygote._proc.kill()
-            await zygote._proc.wait()
-            with pytest.raises(OSError):
+            os.kill(zygote._proc.pid, signal.SIGSTOP)       # a zygote that never answers
+            with pytest.raises(OSError, match="no answer"):
+                await zygote.spawn(["check", str(FIRST)], env)
+            assert zygote._proc.returncode is not None      # killed, so it cannot fork late
+            with pytest.raises(OSError):                     # and it is gone for good
                 await zygote.spawn(["check", str(FIRST)], env)
         finally:
             await zygote.close()

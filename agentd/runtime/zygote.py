@@ -20,9 +20,11 @@ children the plain way.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import ctypes
 import json
 import os
+import signal
 import socket
 import sys
 import time
@@ -34,6 +36,7 @@ MAX_REQUEST = 1 << 20
 TITLE_ROOM = 8192            # bytes of command line a forked child can show
 PR_SET_CHILD_SUBREAPER = 36
 REPARENT_WAIT_S = 5.0
+SPAWN_TIMEOUT_S = 15.0       # a zygote that does not answer (stopped, hung): exec instead
 
 
 # -- the zygote process -------------------------------------------------------------------
@@ -127,7 +130,8 @@ def set_title(argv: list[str]) -> None:
     """Show `argv` as this process's command line (ps, /proc/PID/cmdline), written over the
     memory of the original arguments (cut to its size; Linux)."""
     try:
-        fields = open("/proc/self/stat", "rb").read().rsplit(b")", 1)[1].split()
+        with open("/proc/self/stat", "rb") as stat:
+            fields = stat.read().rsplit(b")", 1)[1].split()
         start, end = int(fields[45]), int(fields[46])      # arg_start, arg_end
     except (OSError, IndexError, ValueError):
         return
@@ -221,7 +225,13 @@ class Zygote:
             try:
                 socket.send_fds(self._sock, [json.dumps({"argv": argv, "env": env}).encode()],
                                 [out_w, err_w])
-                reply = await loop.sock_recv(self._sock, 4096)
+                try:
+                    reply = await asyncio.wait_for(loop.sock_recv(self._sock, 4096),
+                                                   SPAWN_TIMEOUT_S)
+                except TimeoutError:
+                    await self._kill()
+                    raise OSError(f"no answer within {SPAWN_TIMEOUT_S:g} s (stopped?)")\
+                        from None
                 message = json.loads(reply) if reply else {}
                 pid = message.get("spawned")
                 if not isinstance(pid, int):
@@ -240,6 +250,19 @@ class Zygote:
                                              os.fdopen(fd, "rb", buffering=0))
                 streams.append(reader)
             return ForkedProcess(pid, *streams)
+
+    async def _kill(self) -> None:
+        """Kill a zygote that does not answer, and a child it forked too late to say so."""
+        if self._proc.returncode is None:
+            self._proc.kill()
+            await self._proc.wait()
+        try:
+            late = json.loads(self._sock.recv(4096)).get("spawned")
+        except (OSError, ValueError, AttributeError):
+            return
+        if isinstance(late, int):
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(late, signal.SIGKILL)
 
     async def close(self) -> None:
         """Stop the zygote (its children do not depend on it)."""
