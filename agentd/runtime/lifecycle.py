@@ -50,17 +50,22 @@ def _silence_output() -> None:
     os.close(devnull)
 
 
+def prctl(option: int, value: int) -> bool:
+    """Linux prctl(2) with one argument; False where it is missing or refused."""
+    try:
+        libc = ctypes.CDLL(None, use_errno=True)
+        return libc.prctl(option, value, 0, 0, 0) == 0
+    except (OSError, AttributeError):
+        return False
+
+
 def watch_parent() -> bool:
     """Ask the kernel for PARENT_DEATH_SIGNAL when the launcher dies (Linux); False if it
     has died already."""
     expected = os.environ.get(PARENT_ENV)
     if expected is None:
         return True
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        libc.prctl(PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL), 0, 0, 0)
-    except (OSError, AttributeError):
-        pass
+    prctl(PR_SET_PDEATHSIG, int(PARENT_DEATH_SIGNAL))
     return str(os.getppid()) == expected
 
 

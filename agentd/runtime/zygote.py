@@ -156,11 +156,7 @@ def main() -> None:
 def become_subreaper() -> bool:
     """Make this process (the launcher) the parent of orphaned descendants, so that the
     zygote's grandchildren are its children (Linux >= 3.4)."""
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        return libc.prctl(PR_SET_CHILD_SUBREAPER, 1, 0, 0, 0) == 0
-    except (OSError, AttributeError):
-        return False
+    return lifecycle.prctl(PR_SET_CHILD_SUBREAPER, 1)
 
 
 class ForkedProcess:
