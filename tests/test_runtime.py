@@ -46,6 +46,10 @@ def test_paper_case_reaches_the_predicted_consensus_point(path, tmp_path):
     for agent in data["agents"].values():
         assert agent["steps"] == topo.settings.n_steps
         assert abs(agent["state"][0] - 8 / 3) <= 1e-3
+        # On the launcher's clock: past the barrier after start-up began, and the lockstep
+        # (run_s) over before the agent's result arrived.
+        assert 0 < agent["started_s"] <= data["startup_s"]
+        assert agent["started_s"] + agent["run_s"] < agent["launcher_s"]
     assert "consensus REACHED" in result.stdout and "omega^T xbar" in result.stdout
     # The recording holds every step of every agent's signals.
     recording = rrd.read(str(rec))

@@ -144,7 +144,7 @@ def launch(path: Path, *args: str) -> dict:
     agents = data["agents"].values()
     steps = data["summary"]["steps"]
     n = len(data["agents"])
-    run_s = max(a["run_s"] for a in agents)
+    run_s = all_running_s(agents)
     coupling_stages = 4 if "hold" not in args else 1
     stages = steps * coupling_stages + 1
     return {"wall_s": wall, "run_s": run_s, "steps_per_s": steps / run_s,
@@ -154,6 +154,18 @@ def launch(path: Path, *args: str) -> dict:
             "rss_mb": max(a["rss_mb"] for a in agents), "startup_s": data["startup_s"],
             "reached": data["summary"]["reached"], "observer": data.get("observer"),
             "final": {i: a["state"] for i, a in data["agents"].items()}}
+
+
+def all_running_s(agents) -> float:
+    """The lockstep's run time once every agent runs: from the last agent past its start
+    barrier to the last one done (launcher clock). An agent's own run_s also counts its
+    wait for neighbours that started later (0.2-0.3 s at N = 64), which is start-up, not
+    lockstep; the floor is timed the same way, after all its members are up."""
+    agents = list(agents)
+    if all("started_s" in a for a in agents):
+        return (max(a["started_s"] + a["run_s"] for a in agents)
+                - max(a["started_s"] for a in agents))
+    return max(a["run_s"] for a in agents)
 
 
 def recovery(path: Path, t_end: str, kill_at: int) -> dict:
@@ -306,7 +318,7 @@ def main() -> None:
                                  "cpus": _cpus(), "platform": platform.platform()},
                      "quick": a.quick, "reps": reps}
     sizes = [4, 16] if a.quick else [4, 16, 64]
-    steps_for = {4: 500 if a.quick else 1500, 16: 100 if a.quick else 200, 64: 100}
+    steps_for = {4: 500 if a.quick else 1500, 16: 100 if a.quick else 200, 64: 300}
     rounds_for = {n: 4 * steps_for[n] for n in sizes}
 
     log("floor")
@@ -512,7 +524,8 @@ def write_markdown(r: dict, path: Path) -> None:
     lines += ["", "## 2. agentd lockstep through the launcher", "",
               "Ratio: agentd's agent-stage exchanges per second over the floor's at the same "
               "N (for `hold`, one exchange per step). Steps/s are RK4 steps of the whole "
-              "system per second of run time (after the start barrier).", "",
+              "system per second of run time, from the last agent past its start barrier to "
+              "the last one done (the floor is timed once all its members are up).", "",
               "| graph | N | order | coupling | steps/s | agent-steps/s | agent-stages/s | "
               "ratio to floor | CPU us per agent-stage | RSS MB per agent |",
               "|---|---|---|---|---|---|---|---|---|---|"]

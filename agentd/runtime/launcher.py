@@ -391,11 +391,17 @@ class Launcher:
         return list(self.opts.agents)
 
     def _results(self) -> dict[str, dict]:
+        """Each child's result event; an agent's with `started_s`, when (launcher time) it
+        passed its start barrier, so run_s can be placed on the launcher's clock."""
         out = {}
         for c in self.children:
+            started = None
             for e in c.events:
-                if e.get("event") in ("result", "recorded"):
-                    out[e.get("id", "observer")] = e
+                if e.get("event") == "started":
+                    started = e["launcher_s"]
+                elif e.get("event") in ("result", "recorded"):
+                    out[e.get("id", "observer")] = (e if started is None
+                                                    else {**e, "started_s": started})
         return out
 
     def _startup_s(self) -> float | None:
