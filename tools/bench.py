@@ -31,7 +31,7 @@ from agentd.core.generate import random_strongly_connected, ring_with_chords
 from agentd.formats import rrd
 from agentd.formats.recording import signal_paths
 from agentd.formats.topology import Limits, load, parse, to_toml, with_overrides
-from agentd.runtime.launcher import MESH_LIMIT
+from agentd.runtime.placement import MESH_LIMIT
 
 ROOT = Path(__file__).resolve().parent.parent
 FLOOR = ROOT / "tools" / "floor.py"
@@ -58,8 +58,8 @@ def repeat(reps: int, fn: Callable[[], dict]) -> list[dict]:
 # --- 1. the floor ---------------------------------------------------------------------
 
 def floor(n: int, rounds: int, *levers: str) -> dict:
-    """The floor with agentd's process configuration at this N (one Zenoh worker thread;
-    clients of one router above MESH_LIMIT), or with `levers` changed."""
+    """The floor with agentd's process configuration at this N (a peer mesh with the split
+    placement up to MESH_LIMIT, clients of one router above), or with `levers` changed."""
     routed = ["--hub-routed"] if n > MESH_LIMIT else []
     try:
         out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
@@ -72,11 +72,14 @@ def floor(n: int, rounds: int, *levers: str) -> dict:
     return json.loads(out.stdout)
 
 
-LEVERS = [("agentd's configuration (Zenoh's threads, ring channel, batched, Unix sockets)",
-           []),
+LEVERS = [("agentd's configuration (split placement, Zenoh's threads, ring channel, "
+           "batched, Unix sockets)", []),
+          ("no CPU placement (the kernel places every thread; agentd: --placement none)",
+           ["--placement", "none"]),
           ("one Zenoh worker thread for rx/acc/net (not used: see placement.py)",
            ["--runtime", "one-worker"]),
-          ("each process pinned to one CPU (agentd: --pin-cpus)", ["--affinity"]),
+          ("each process pinned to one CPU (agentd: --placement spread)",
+           ["--placement", "spread"]),
           ("publisher express (no batching)", ["--express"]),
           ("FIFO channel instead of ring", ["--recv", "fifo"]),
           ("the round in a callback on Zenoh's receive thread (no handoff to Python's)",

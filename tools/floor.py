@@ -3,7 +3,8 @@ lockstep (no mathematics, no recording), with agentd's session settings and code
 
     python tools/floor.py --agents 4 --rounds 20000
         [--recv fifo|ring|ring-poll|queue|asyncio|direct] [--express | --no-express]
-        [--lowlatency] [--runtime RON|default] [--affinity] [--links unix|tcp] [--hub-routed]
+        [--lowlatency] [--runtime RON|default] [--placement auto|split|spread|none]
+        [--links unix|tcp] [--hub-routed]
 
 Process i listens to process i-1 only. In every round each process publishes a stage record
 (agentd.formats.wire, step = round) and waits for its neighbour's record of the same round.
@@ -16,7 +17,9 @@ blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop)
 Python thread; the publish happens on Zenoh's thread).
 Process configurations (issue #12's levers): publisher `--express`, Zenoh's low-latency
 transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
-one CPU per member (`--affinity`), loopback TCP links instead of Unix sockets
+CPU placement (`--placement`, as agentd's: by default `split` up to MESH_LIMIT members, the
+rounds' thread on one half of the CPUs and Zenoh's threads on the other; `spread`: one CPU
+per member; `none`), loopback TCP links instead of Unix sockets
 (`--links tcp`; agentd's local links are Unix sockets).
 """
 
@@ -39,7 +42,7 @@ import zenoh
 
 from agentd.formats import wire
 from agentd.runtime.launcher import free_loopback_endpoint
-from agentd.runtime.placement import ONE_WORKER
+from agentd.runtime.placement import MESH_LIMIT, ONE_WORKER, PLACEMENTS, resolve, split_halves
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 
@@ -61,9 +64,12 @@ def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 
 
 def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
            opts: argparse.Namespace) -> dict:
-    if opts.affinity:
-        cpus = sorted(os.sched_getaffinity(0))
+    cpus = sorted(os.sched_getaffinity(0))
+    rest, rounds_cpus = split_halves(cpus)
+    if opts.placement == "spread":
         os.sched_setaffinity(0, {cpus[i % len(cpus)]})
+    elif opts.placement == "split" and rest:   # Zenoh's threads inherit this; rounds move
+        os.sched_setaffinity(0, set(rest))
     listen = (f"unixsock-stream/{opts.unix_dir}/m{i}.sock",) \
         if opts.unix_dir and not opts.hub_routed else ()
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
@@ -135,6 +141,8 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
                 await wake["future"]
             pending.discard(r)
 
+    if opts.placement == "split" and rest:
+        os.sched_setaffinity(0, set(rounds_cpus))      # this thread alone
     cpu0, t0 = time.process_time(), time.perf_counter()
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
@@ -164,6 +172,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
          ) -> dict:
     """Run the floor once; figures over all members (opts: the command line's levers)."""
     opts = opts or parser().parse_args([])
+    opts.placement = resolve(opts.placement, n, MESH_LIMIT)
     run = f"{time.time_ns()}"
     private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.links == "unix" else None
     endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
@@ -172,7 +181,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
                                          if opts.hub_routed else {})))
     flags = [*(["--express"] if opts.express else ["--no-express"]),
              *(["--lowlatency"] if opts.lowlatency else []),
-             *(["--affinity"] if opts.affinity else []),
+             "--placement", opts.placement,
              *(["--unix-dir", private] if private else []),
              *(["--hub-routed"] if opts.hub_routed else [])]
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
@@ -196,7 +205,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     wall = max(r["wall_s"] for r in results)
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
-            "runtime": opts.runtime or "zenoh", "affinity": opts.affinity,
+            "runtime": opts.runtime or "zenoh", "placement": opts.placement,
             "links": opts.links, "hub_routed": opts.hub_routed,
             "agents": n, "rounds": rounds, "wall_s": wall,
             "agent_stages_per_s": n * rounds / wall,
@@ -234,7 +243,9 @@ def parser() -> argparse.ArgumentParser:
                    "without: Zenoh's own threads, as agentd)")
     p.add_argument("--hub-routed", action="store_true",
                    help="members are clients of one router (agentd above MESH_LIMIT)")
-    p.add_argument("--affinity", action="store_true")
+    p.add_argument("--placement", choices=PLACEMENTS, default="auto",
+                   help="CPU placement of the members' threads, as agentd's --placement "
+                        "(default auto: split up to MESH_LIMIT members, none above)")
     p.add_argument("--links", choices=["unix", "tcp"], default="unix",
                    help="Unix sockets in a private directory (as agentd) or loopback TCP")
     p.add_argument("--unix-dir", help=argparse.SUPPRESS)

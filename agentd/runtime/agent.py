@@ -33,7 +33,8 @@ from agentd.core.node import AgentNode, build_node
 from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
-from agentd.runtime.lifecycle import emit, run_process, run_thread, say
+from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
+from agentd.runtime.placement import pin_lockstep_thread
 from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -200,6 +201,8 @@ class Agent:
     def _lockstep(self) -> None:
         """The lockstep thread: drive the node until its last point; its CPU time is
         reported in the result (lockstep_cpu_s)."""
+        name_thread("lockstep")          # as tools/cpu_by_thread.py and /proc show it
+        pin_lockstep_thread()            # --placement split: onto the lockstep CPUs
         cpu0 = time.thread_time()
         try:
             self._drive()

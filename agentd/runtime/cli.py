@@ -28,6 +28,7 @@ from agentd.formats.topology import (
 )
 from agentd.runtime.errors import InputError
 from agentd.runtime.network_checks import host_part, network, secure_network
+from agentd.runtime.placement import MESH_LIMIT, PLACEMENTS
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 4
@@ -171,9 +172,11 @@ def _parser() -> argparse.ArgumentParser:
                     help="start this host's processes as forks of one pre-imported process "
                          "(default: skips each child's imports) or each with its own "
                          "Python interpreter")
-    sp.add_argument("--pin-cpus", action="store_true",
-                    help="pin each process to one CPU, round robin (measured slower for "
-                         "agentd on 2 cores: BENCHMARKS.md)")
+    sp.add_argument("--placement", choices=PLACEMENTS, default="auto",
+                    help="CPUs of the children's threads: split (the agents' lockstep "
+                         "threads on half of the CPUs, all else on the other half), spread "
+                         "(each process on one CPU), none; auto (default): split up to "
+                         f"{MESH_LIMIT} processes, none above (README, Benchmarks)")
     sec = sp.add_argument_group("hosts and security (README, \"Security\")")
     sec.add_argument("--host", metavar="NAME",
                      help="run this host's part of the file's [hosts] table (its agents; "
@@ -382,7 +385,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
                                   expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet, resume=args.resume,
-                                  pin_cpus=args.pin_cpus, local_links=args.local_links,
+                                  placement=args.placement, local_links=args.local_links,
                                   spawn=args.spawn,
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)

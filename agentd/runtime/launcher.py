@@ -36,7 +36,7 @@ from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
-from agentd.runtime.placement import child_environment
+from agentd.runtime.placement import MESH_LIMIT, child_environment, resolve
 from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 from agentd.runtime.zygote import ForkedProcess, Zygote
@@ -54,11 +54,6 @@ HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is kill
                               # restarted observer reads the recording so far first)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
-# Above this many local processes the children are clients of the hub (a Zenoh router)
-# instead of a full mesh of peers (n - 1 links each). Measured on 2 cores (ring with chords,
-# exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
-# instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
-MESH_LIMIT = 16
 PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
 
 
@@ -84,7 +79,7 @@ class LaunchOptions:
     quiet: bool = False
     resume: bool = False                   # this host's processes continue from checkpoints
     error_estimate: Callable[[], dict | None] | None = None   # a centralised side run
-    pin_cpus: bool = False                 # each child on one CPU, round robin (placement)
+    placement: str = "auto"               # CPUs of the children's threads (placement.py)
     local_links: str = "unix"              # this host's links: "unix" sockets or loopback "tcp"
     spawn: str = "fork"                    # children forked from a zygote, or "exec"
 
@@ -127,8 +122,9 @@ class Launcher:
     async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process | ForkedProcess:
         index = next((k for k, c in enumerate(self.children) if c.command == cmd),
                      len(self.children))               # a restarted child keeps its CPU
+        placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT)
         env = {**os.environ, PARENT_ENV: str(os.getpid()),
-               **child_environment(index, self.opts.pin_cpus)}
+               **child_environment(index, placement, role=cmd[3])}
         if self._zygote is not None and cmd[:3] == [sys.executable, "-m", "agentd"]:
             try:
                 return await self._zygote.spawn(cmd[3:], env)

@@ -23,6 +23,7 @@ from agentd.runtime.signals import SignalBridge
 EXIT_SIGNAL = 130
 PARENT_ENV = "AGENTD_PARENT_PID"   # set by the launcher for its children
 PR_SET_PDEATHSIG = 1
+PR_SET_NAME = 15
 PARENT_DEATH_SIGNAL = signal.SIGHUP
 
 
@@ -50,7 +51,12 @@ def _silence_output() -> None:
     os.close(devnull)
 
 
-def prctl(option: int, value: int) -> bool:
+def name_thread(name: str) -> None:
+    """The calling thread's name as the kernel shows it (/proc, ps, top; 15 bytes)."""
+    prctl(PR_SET_NAME, name.encode()[:15])
+
+
+def prctl(option: int, value: int | bytes) -> bool:
     """Linux prctl(2) with one argument; False where it is missing or refused."""
     try:
         libc = ctypes.CDLL(None, use_errno=True)

@@ -1,43 +1,109 @@
-"""How the launcher places its children on this machine: optionally one CPU each
-(`--pin-cpus`, round robin). Zenoh's runtime threads stay Zenoh's own unless the user sets
-ZENOH_RUNTIME (passed through to the children).
+"""Where the launcher's children run on this machine: how they link (a peer mesh up to
+MESH_LIMIT processes, clients of the hub above) and on which CPUs (`launch --placement`).
 
-Measured with tools/floor.py and tools/bench.py (BENCHMARKS.md, section 8) on 2 cores:
-- Handing Zenoh's rx/acc/net work to one app worker thread (ONE_WORKER below) raised
-  agentd's lockstep rate by ~30 % on paper case 1, but it is not used: a peer that stops
-  reading (an observer under SIGSTOP, tests/test_failures.py) then blocks that one thread,
-  the process stops sending keep-alives, and its neighbours drop it after the lease (2 of 5
-  runs failed; 0 of 3 with Zenoh's default threads). Robustness first.
-- Pinning each process to one CPU helps the floor but slows agentd (whose processes have
-  more threads), so it is opt-in.
-AGENTD_PIN_CPUS=0 disables pinning even when asked for.
+- `split`: every agent's lockstep thread on one half of the CPUs, every other thread of
+  every child (Zenoh's runtime threads, the asyncio control plane, the observer) on the
+  other half. On 2 cores: the lockstep threads share CPU 1, the rest CPU 0.
+- `spread`: each child on one CPU, round robin, all its threads together.
+- `none`: the kernel places every thread.
+- `auto` (default): `split` when this host starts at most MESH_LIMIT processes (its
+  children form a peer mesh) and has 2 CPUs or more; `none` above that.
+
+Measured on 2 cores (BENCHMARKS.md, "fourth pass"), paper case 1, exact: `split` ran the
+lockstep 1.3-1.4x as fast as `none` with ~25 % less CPU per agent-stage (the Python threads
+and Zenoh's threads stop evicting each other's caches; each half runs the same code for
+every process), `spread` like `none`; a 16-agent ring with chords 1.15-1.25x; at 64 agents
+(clients of a router) no gain, hence `none` there. Pinning changes no arithmetic: results
+are bit-identical under every placement. Zenoh's runtime threads stay Zenoh's own unless
+the user sets ZENOH_RUNTIME (passed through to the children). AGENTD_PIN_CPUS=0 turns all
+pinning off.
+
+Measured, not used (BENCHMARKS.md, section 8): handing Zenoh's rx/acc/net work to one app
+worker thread (ONE_WORKER below) raised the lockstep rate by ~30 %, but a peer that stops
+reading (an observer under SIGSTOP, tests/test_failures.py) then blocks that one thread,
+the process stops sending keep-alives, and its neighbours drop it after the lease (2 of 5
+runs failed; 0 of 3 with Zenoh's default threads). Robustness first.
 """
 
 from __future__ import annotations
 
 import os
 
-CPU_ENV = "AGENTD_CPU"                 # the CPU a child pins itself to, set by the launcher
+# Above this many local processes the children are clients of the hub (a Zenoh router)
+# instead of a full mesh of peers (n - 1 links each). Measured on 2 cores (ring with chords,
+# exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
+# instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
+MESH_LIMIT = 16
+PLACEMENTS = ("auto", "split", "spread", "none")
+CPU_ENV = "AGENTD_CPU"             # spread: the CPU a child pins itself to
+SPLIT_ENV = "AGENTD_CPU_SPLIT"     # split: "<other CPUs>/<lockstep CPUs>", e.g. "0/1"
 PIN_ENV = "AGENTD_PIN_CPUS"
 # Measured, not used (see above): one Zenoh worker thread doing rx, acc and net.
 ONE_WORKER = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
               "app: (worker_threads: 1))")
 
 
-def child_environment(index: int, pin: bool) -> dict[str, str]:
-    """Environment entries for the launcher's `index`-th child."""
-    cpus = sorted(os.sched_getaffinity(0))
-    if pin and len(cpus) > 1 and os.environ.get(PIN_ENV, "1") != "0":
+def resolve(placement: str, processes: int, mesh_limit: int) -> str:
+    """The placement `auto` stands for on this host (others unchanged)."""
+    if placement != "auto":
+        return placement
+    return "split" if processes <= mesh_limit and len(_cpus()) > 1 else "none"
+
+
+def split_halves(cpus: list[int]) -> tuple[list[int], list[int]]:
+    """(CPUs for everything but the lockstep, CPUs for the lockstep threads)."""
+    half = len(cpus) // 2
+    return cpus[:half], cpus[half:]
+
+
+def child_environment(index: int, placement: str, role: str) -> dict[str, str]:
+    """Environment entries for the launcher's `index`-th child (`role`: agent/observer)."""
+    cpus = _cpus()
+    if len(cpus) < 2 or os.environ.get(PIN_ENV, "1") == "0":
+        return {}
+    if placement == "spread":
         return {CPU_ENV: str(cpus[index % len(cpus)])}
+    if placement == "split":
+        rest, lockstep = split_halves(cpus)
+        return {SPLIT_ENV: f"{_text(rest)}/{_text(lockstep if role == 'agent' else rest)}"}
     return {}
 
 
 def pin_self() -> None:
-    """In a child, before any thread starts: keep to the CPU the launcher chose."""
-    cpu = os.environ.get(CPU_ENV)
-    if cpu is None or not cpu.isdigit():
+    """In a child, before any thread starts: keep to the CPUs the launcher chose (threads
+    started later inherit them)."""
+    spread = os.environ.get(CPU_ENV)
+    if spread is not None:
+        _pin(_parse(spread))
+    split = os.environ.get(SPLIT_ENV)
+    if split is not None and "/" in split:
+        _pin(_parse(split.split("/", 1)[0]))
+
+
+def pin_lockstep_thread() -> None:
+    """In the lockstep thread, first thing: move this thread alone (Linux affinity is per
+    thread) to the lockstep CPUs under `split`."""
+    split = os.environ.get(SPLIT_ENV)
+    if split is not None and "/" in split:
+        _pin(_parse(split.split("/", 1)[1]))
+
+
+def _pin(cpus: set[int]) -> None:
+    if not cpus:
         return
     try:
-        os.sched_setaffinity(0, {int(cpu)})
+        os.sched_setaffinity(0, cpus)      # 0: the calling thread
     except OSError:
-        pass                            # that CPU is not ours (cgroup changed): run anywhere
+        pass                               # not ours (cgroup changed): run anywhere
+
+
+def _parse(text: str) -> set[int]:
+    return {int(c) for c in text.split(",") if c.isdigit()}
+
+
+def _text(cpus: list[int]) -> str:
+    return ",".join(str(c) for c in cpus)
+
+
+def _cpus() -> list[int]:
+    return sorted(os.sched_getaffinity(0))
