@@ -37,13 +37,16 @@ def test_child_environments(monkeypatch):
     monkeypatch.delenv(placement.PIN_ENV, raising=False)
     assert placement.split_halves([0, 1]) == ([0], [1])
     assert placement.split_halves([0, 1, 2]) == ([0], [1, 2])
-    split = placement.SPLIT_ENV
-    assert placement.child_environment(0, "split", "agent") == {split: "0,1/2,5"}
-    assert placement.child_environment(0, "split", "observer") == {split: "0,1/0,1"}
-    assert placement.child_environment(5, "spread", "agent") == {placement.CPU_ENV: "1"}
-    assert placement.child_environment(0, "none", "agent") == {}
+    split, express = placement.SPLIT_ENV, placement.EXPRESS_ENV
+    env = placement.child_environment
+    assert env(0, "split", "agent", 16) == {split: "0,1/2,5"}
+    assert env(0, "split", "observer", 16) == {split: "0,1/0,1"}
+    # Few agents per lockstep CPU (2 here): express stage publishers too.
+    assert env(0, "split", "agent", 8) == {split: "0,1/2,5", express: "1"}
+    assert env(5, "spread", "agent", 4) == {placement.CPU_ENV: "1"}
+    assert env(0, "none", "agent", 4) == {}
     monkeypatch.setenv(placement.PIN_ENV, "0")              # the user's off switch
-    assert placement.child_environment(0, "split", "agent") == {}
+    assert env(0, "split", "agent", 4) == {}
 
 
 def _threads(pid: int) -> dict[str, set[str]]:

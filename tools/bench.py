@@ -72,15 +72,16 @@ def floor(n: int, rounds: int, *levers: str) -> dict:
     return json.loads(out.stdout)
 
 
-LEVERS = [("agentd's configuration (split placement, Zenoh's threads, ring channel, "
-           "batched, Unix sockets)", []),
+LEVERS = [("agentd's configuration (split placement, express stage publisher, Zenoh's "
+           "threads, ring channel, Unix sockets)", []),
           ("no CPU placement (the kernel places every thread; agentd: --placement none)",
            ["--placement", "none"]),
           ("one Zenoh worker thread for rx/acc/net (not used: see placement.py)",
            ["--runtime", "one-worker"]),
           ("each process pinned to one CPU (agentd: --placement spread)",
            ["--placement", "spread"]),
-          ("publisher express (no batching)", ["--express"]),
+          ("stage publisher batched instead of express (agentd: express under split "
+           "with up to 4 agents per lockstep CPU)", ["--no-express"]),
           ("FIFO channel instead of ring", ["--recv", "fifo"]),
           ("the round in a callback on Zenoh's receive thread (no handoff to Python's)",
            ["--recv", "direct", "--timeout", "60"]),

@@ -15,7 +15,8 @@ blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop)
 (Python callback into a SimpleQueue), `asyncio` (callback + call_soon_threadsafe), `direct`
 (the whole round in a callback on Zenoh's receive thread, `indirect=False`: no handoff to a
 Python thread; the publish happens on Zenoh's thread).
-Process configurations (issue #12's levers): publisher `--express`, Zenoh's low-latency
+Process configurations (issue #12's levers): publisher `--express`/`--no-express`
+(default: as agentd's stage publisher, placement.py), Zenoh's low-latency
 transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
 CPU placement (`--placement`, as agentd's: by default `split` up to MESH_LIMIT members, the
 rounds' thread on one half of the CPUs and Zenoh's threads on the other; `spread`: one CPU
@@ -42,7 +43,14 @@ import zenoh
 
 from agentd.formats import wire
 from agentd.runtime.launcher import free_loopback_endpoint
-from agentd.runtime.placement import MESH_LIMIT, ONE_WORKER, PLACEMENTS, resolve, split_halves
+from agentd.runtime.placement import (
+    MESH_LIMIT,
+    ONE_WORKER,
+    PLACEMENTS,
+    express_for,
+    resolve,
+    split_halves,
+)
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 
@@ -173,6 +181,9 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     """Run the floor once; figures over all members (opts: the command line's levers)."""
     opts = opts or parser().parse_args([])
     opts.placement = resolve(opts.placement, n, MESH_LIMIT)
+    if opts.express is None:
+        rounds_cpus = split_halves(sorted(os.sched_getaffinity(0)))[1]
+        opts.express = opts.placement == "split" and express_for(n, len(rounds_cpus))
     run = f"{time.time_ns()}"
     private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.links == "unix" else None
     endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
@@ -236,8 +247,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--rounds", type=int, default=20000)
     p.add_argument("--recv", choices=["fifo", "ring", "ring-poll", "queue", "asyncio", "direct"],
                    default="ring")
-    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=False,
-                   help="express publisher (agentd's stage publisher is not)")
+    p.add_argument("--express", action=argparse.BooleanOptionalAction, default=None,
+                   help="express publisher (default: as agentd's stage publisher, express "
+                        "under the split placement with few members per CPU)")
     p.add_argument("--lowlatency", action="store_true")
     p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON, or 'one-worker'; "
                    "without: Zenoh's own threads, as agentd)")

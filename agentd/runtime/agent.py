@@ -34,7 +34,7 @@ from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
-from agentd.runtime.placement import pin_lockstep_thread
+from agentd.runtime.placement import express_stages, pin_lockstep_thread
 from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -107,8 +107,8 @@ class Agent:
             self._rings[j] = self.session.declare_subscriber(
                 wire.stage_key(run, j), zenoh.handlers.RingChannel(RING_CAPACITY))
             declared.append(self._rings[j])
-        self.stage_pub = self.session.declare_publisher(
-            wire.stage_key(run, me), express=False,
+        self.stage_pub = self.session.declare_publisher(    # express: placement.py
+            wire.stage_key(run, me), express=express_stages(),
             congestion_control=zenoh.CongestionControl.BLOCK,
             reliability=zenoh.Reliability.RELIABLE)
         # Telemetry never blocks the agent: a full queue drops, the observer asks again.

@@ -124,7 +124,8 @@ class Launcher:
                      len(self.children))               # a restarted child keeps its CPU
         placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT)
         env = {**os.environ, PARENT_ENV: str(os.getpid()),
-               **child_environment(index, placement, role=cmd[3])}
+               **child_environment(index, placement, role=cmd[3],
+                                   agents=len(self._local_agents()))}
         if self._zygote is not None and cmd[:3] == [sys.executable, "-m", "agentd"]:
             try:
                 return await self._zygote.spawn(cmd[3:], env)

@@ -8,6 +8,8 @@ MESH_LIMIT processes, clients of the hub above) and on which CPUs (`launch --pla
 - `none`: the kernel places every thread.
 - `auto` (default): `split` when this host starts at most MESH_LIMIT processes (its
   children form a peer mesh) and has 2 CPUs or more; `none` above that.
+Under `split` with few agents per lockstep CPU the stage publishers are also express
+(EXPRESS_AGENTS_PER_CPU below).
 
 Measured on 2 cores (BENCHMARKS.md, "fourth pass"), paper case 1, exact: `split` ran the
 lockstep 1.3-1.4x as fast as `none` with ~25 % less CPU per agent-stage (the Python threads
@@ -35,6 +37,14 @@ import os
 # instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
 MESH_LIMIT = 16
 PLACEMENTS = ("auto", "split", "spread", "none")
+# Under split with at most this many agents per lockstep CPU, the agents' stage publishers
+# are express (each put written to the socket by the lockstep thread itself, no hand-over
+# to Zenoh's tx thread on the other CPUs). Measured on 2 cores: paper case 1 (4 agents,
+# 1 lockstep CPU) 1.85-1.97e4 agent-stages/s express vs 1.51-1.84e4 batched, recorded end
+# to end 14.3-14.6 s vs 15.7-15.9 s; at 16 agents (lockstep CPU busy) and at 64 batched
+# was as fast or faster.
+EXPRESS_AGENTS_PER_CPU = 4
+EXPRESS_ENV = "AGENTD_EXPRESS_STAGES"
 CPU_ENV = "AGENTD_CPU"             # spread: the CPU a child pins itself to
 SPLIT_ENV = "AGENTD_CPU_SPLIT"     # split: "<other CPUs>/<lockstep CPUs>", e.g. "0/1"
 PIN_ENV = "AGENTD_PIN_CPUS"
@@ -56,8 +66,10 @@ def split_halves(cpus: list[int]) -> tuple[list[int], list[int]]:
     return cpus[:half], cpus[half:]
 
 
-def child_environment(index: int, placement: str, role: str) -> dict[str, str]:
-    """Environment entries for the launcher's `index`-th child (`role`: agent/observer)."""
+def child_environment(index: int, placement: str, role: str, agents: int
+                      ) -> dict[str, str]:
+    """Environment entries for the launcher's `index`-th child (`role`: agent/observer;
+    `agents`: how many agents this host starts)."""
     cpus = _cpus()
     if len(cpus) < 2 or os.environ.get(PIN_ENV, "1") == "0":
         return {}
@@ -65,8 +77,21 @@ def child_environment(index: int, placement: str, role: str) -> dict[str, str]:
         return {CPU_ENV: str(cpus[index % len(cpus)])}
     if placement == "split":
         rest, lockstep = split_halves(cpus)
-        return {SPLIT_ENV: f"{_text(rest)}/{_text(lockstep if role == 'agent' else rest)}"}
+        env = {SPLIT_ENV: f"{_text(rest)}/{_text(lockstep if role == 'agent' else rest)}"}
+        if express_for(agents, len(lockstep)):
+            env[EXPRESS_ENV] = "1"
+        return env
     return {}
+
+
+def express_for(agents: int, lockstep_cpus: int) -> bool:
+    """Whether split placement makes the agents' stage publishers express."""
+    return agents <= EXPRESS_AGENTS_PER_CPU * lockstep_cpus
+
+
+def express_stages() -> bool:
+    """In an agent: publish stage values express (set by the launcher under split)."""
+    return os.environ.get(EXPRESS_ENV) == "1"
 
 
 def pin_self() -> None:
