@@ -238,3 +238,41 @@ def test_fuzzed_topologies_give_exit_0_or_2_never_a_traceback(data, tmp_path, ca
     assert code in (0, 2), err
     if code == 2:
         assert err and all(ln.startswith("error: ") for ln in err.splitlines() if ln), err
+
+
+class _Flood:
+    """A subscriber's channel that never runs dry (a peer flooding the telemetry key)."""
+
+    class _Sample:
+        class payload:                                      # as on a Zenoh sample
+            @staticmethod
+            def to_bytes() -> bytes:
+                return b"\x93not a batch"
+
+    def __init__(self, count: float = float("inf")) -> None:
+        self.left = count
+
+    def try_recv(self):
+        if self.left <= 0:
+            return None
+        self.left -= 1
+        return self._Sample()
+
+
+def test_a_telemetry_flood_cannot_keep_the_observer_from_its_sign_of_life():
+    """The observer records for at most DRAIN_BUDGET_S per tick, so its progress beat (the
+    launcher kills a child silent for 5 s) comes round even when batches arrive faster than
+    they are recorded; the last drain at the end takes everything."""
+    from agentd.formats.topology import load
+    from agentd.runtime import observer
+    from agentd.runtime.zenoh_config import NetworkOptions
+    obs = observer.Observer(load(FIRST), observer.ObserverOptions(run_id="r", path="x.rrd"),
+                            NetworkOptions())
+    obs.telemetry = _Flood()
+    t0 = time.monotonic()
+    obs._drain()
+    assert time.monotonic() - t0 < observer.DRAIN_BUDGET_S + 0.5
+    assert obs.bad_messages > 0                              # counted, never recorded
+    obs.telemetry, obs.bad_messages = _Flood(50_000), 0
+    obs._drain(budget_s=float("inf"))
+    assert obs.bad_messages == 50_000

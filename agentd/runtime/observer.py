@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import math
 import time
 from dataclasses import dataclass, field
 
@@ -30,6 +31,8 @@ ASK_AGAIN_S = 1.0             # how often missing batches are asked for
 MERGE_TIMEOUT_S = 120.0
 HISTORY_TIMEOUT_S = 5.0
 GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's lease is ~10 s)
+DRAIN_BUDGET_S = 0.2          # recording per tick, at most (the tick also beats every 0.5 s)
+FLUSH_TIMEOUT_S = 1.0         # a periodic flush waits this long at most (the data stays queued)
 
 
 @dataclass(frozen=True)
@@ -119,12 +122,14 @@ class Observer:
                 zenoh.handlers.FifoChannel(4 * wire.MAX_PER_QUERY),
                 consolidation=zenoh.ConsolidationMode.NONE, timeout=HISTORY_TIMEOUT_S)))
 
-    def _take_replies(self) -> None:
-        """Replies to our history queries, polled (no Python code on Zenoh's threads)."""
+    def _take_replies(self, budget_end: float) -> None:
+        """Replies to our history queries, polled (no Python code on Zenoh's threads), until
+        `budget_end` (monotonic); the rest wait for the next tick."""
         now, keep = time.monotonic(), []
         for until, replies in self._replies:
             try:
-                while (reply := replies.try_recv()) is not None:
+                while (time.monotonic() < budget_end
+                       and (reply := replies.try_recv()) is not None):
                     if reply.ok is not None:
                         self._on_batch(reply.ok.payload.to_bytes())
             except zenoh.ZError:             # the query is over and its channel gone
@@ -133,10 +138,15 @@ class Observer:
                 keep.append((until, replies))
         self._replies = keep
 
-    def _drain(self) -> None:
-        while (sample := self.telemetry.try_recv()) is not None:
+    def _drain(self, budget_s: float = DRAIN_BUDGET_S) -> None:
+        """Record what has arrived, for at most `budget_s`: batches that come in faster
+        than they are recorded (a backlog after a restart, a starved CPU) wait in the ring
+        for the next tick instead of keeping the tick, and the launcher's sign of life,
+        from coming round."""
+        until = time.monotonic() + budget_s
+        while time.monotonic() < until and (sample := self.telemetry.try_recv()) is not None:
             self._on_batch(sample.payload.to_bytes())
-        self._take_replies()
+        self._take_replies(until)
 
     async def _tick(self) -> None:
         """Record what arrived, flush, ask again for what is missing."""
@@ -149,8 +159,8 @@ class Observer:
                 emit("progress", id="observer", step=sum(len(r.batches)
                                                          for r in self.agents.values()))
                 next_beat = now + 0.5
-            if now >= next_flush:
-                self.rec.flush(timeout_sec=5.0)
+            if now >= next_flush:                # short: a slow disk must not look hung
+                self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
                 next_flush = now + self.opts.flush_interval
             if now >= next_ask:
                 self._ask_again()
@@ -204,7 +214,7 @@ class Observer:
                         await self._observe(presence)
                     finally:
                         ticker.cancel()
-                self._drain()
+                self._drain(budget_s=math.inf)     # the last of it, however long
         finally:
             if self.rec is not None:
                 self.rec.flush()
