@@ -44,12 +44,14 @@ import zenoh
 from agentd.formats import wire
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.placement import (
+    EXPRESS_ENV,
     MESH_LIMIT,
     ONE_WORKER,
     PLACEMENTS,
-    express_for,
+    child_environment,
+    pin_lockstep_thread,
+    pin_self,
     resolve,
-    split_halves,
 )
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
@@ -72,12 +74,7 @@ def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 
 
 def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
            opts: argparse.Namespace) -> dict:
-    cpus = sorted(os.sched_getaffinity(0))
-    rest, rounds_cpus = split_halves(cpus)
-    if opts.placement == "spread":
-        os.sched_setaffinity(0, {cpus[i % len(cpus)]})
-    elif opts.placement == "split" and rest:   # Zenoh's threads inherit this; rounds move
-        os.sched_setaffinity(0, set(rest))
+    pin_self()                 # agentd's placement, from the environment ring() set
     listen = (f"unixsock-stream/{opts.unix_dir}/m{i}.sock",) \
         if opts.unix_dir and not opts.hub_routed else ()
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
@@ -149,8 +146,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
                 await wake["future"]
             pending.discard(r)
 
-    if opts.placement == "split" and rest:
-        os.sched_setaffinity(0, set(rounds_cpus))      # this thread alone
+    pin_lockstep_thread()      # split: the rounds' thread onto the lockstep CPUs
     cpu0, t0 = time.process_time(), time.perf_counter()
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
@@ -181,9 +177,9 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     """Run the floor once; figures over all members (opts: the command line's levers)."""
     opts = opts or parser().parse_args([])
     opts.placement = resolve(opts.placement, n, MESH_LIMIT)
-    if opts.express is None:
-        rounds_cpus = split_halves(sorted(os.sched_getaffinity(0)))[1]
-        opts.express = opts.placement == "split" and express_for(n, len(rounds_cpus))
+    placed = [child_environment(i, opts.placement, "agent", n) for i in range(n)]
+    if opts.express is None:                  # as the launcher would set it for agents
+        opts.express = EXPRESS_ENV in placed[0]
     run = f"{time.time_ns()}"
     private = tempfile.mkdtemp(prefix="agentd-floor-") if opts.links == "unix" else None
     endpoint = f"unixsock-stream/{private}/hub.sock" if private else free_loopback_endpoint()
@@ -192,7 +188,6 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
                                          if opts.hub_routed else {})))
     flags = [*(["--express"] if opts.express else ["--no-express"]),
              *(["--lowlatency"] if opts.lowlatency else []),
-             "--placement", opts.placement,
              *(["--unix-dir", private] if private else []),
              *(["--hub-routed"] if opts.hub_routed else [])]
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
@@ -203,7 +198,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
         procs += [subprocess.Popen(
             [sys.executable, __file__, "--member", str(i), "--agents", str(n), "--rounds",
              str(rounds), "--run", run, "--connect", endpoint, "--recv", recv, *flags],
-            stdout=subprocess.PIPE, text=True, env=env) for i in range(n)]
+            stdout=subprocess.PIPE, text=True, env={**env, **placed[i]}) for i in range(n)]
         results = _collect(procs, time.monotonic() + opts.timeout)
     finally:
         for p in procs:

@@ -100,17 +100,19 @@ def pin_self() -> None:
     spread = os.environ.get(CPU_ENV)
     if spread is not None:
         _pin(_parse(spread))
-    split = os.environ.get(SPLIT_ENV)
-    if split is not None and "/" in split:
-        _pin(_parse(split.split("/", 1)[0]))
+    _pin(_split_half(0))
 
 
 def pin_lockstep_thread() -> None:
     """In the lockstep thread, first thing: move this thread alone (Linux affinity is per
     thread) to the lockstep CPUs under `split`."""
-    split = os.environ.get(SPLIT_ENV)
-    if split is not None and "/" in split:
-        _pin(_parse(split.split("/", 1)[1]))
+    _pin(_split_half(1))
+
+
+def _split_half(k: int) -> set[int]:
+    """Under split, the CPUs of SPLIT_ENV's half `k` (0: the rest, 1: the lockstep)."""
+    halves = os.environ.get(SPLIT_ENV, "").split("/", 1)
+    return _parse(halves[k]) if len(halves) == 2 else set()
 
 
 def _pin(cpus: set[int]) -> None:
