@@ -23,6 +23,22 @@ def test_floor_ring_exchanges_in_lockstep():
     assert result["agent_stages_per_s"] > 0 and result["cpu_us_per_agent_stage"] > 0
 
 
+def test_the_floor_on_a_topology_listens_to_every_in_neighbour():
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        import floor
+    finally:
+        sys.path.pop(0)
+    paper = ROOT / "topologies" / "psillakis-first-order.toml"
+    opts = floor.parser().parse_args(["--graph", str(paper)])
+    result = floor.ring(99, 200, opts=opts)        # the file's 4 agents, not 99
+    assert result["agents"] == 4 and result["graph"] == str(paper)
+    # Agent 1 has two in-neighbours (2 and 4), the others one: 5 records per round, every
+    # one of them received (the ring alone would be 4 per round).
+    assert result["received"] == 200 * 5
+    assert floor.ring(4, 200)["received"] == 200 * 4
+
+
 def test_a_floor_ring_that_does_not_finish_is_reported_not_waited_for():
     sys.path.insert(0, str(ROOT / "tools"))
     try:

@@ -346,8 +346,11 @@ def main() -> None:
                         ("random", 2, "exact"), ("ring+chords", 2, "hold")]
             if not a.full:   # the default stays near 5 minutes on 2 cores
                 variants = variants[:3] if n == 16 else variants[:2]
+            if n == 64:      # the floor's own graph: the like-for-like ratio
+                variants = [("ring", 1, "exact"), *variants]
             for shape, order, coupling in variants:
-                make = ring_with_chords if shape == "ring+chords" else random_strongly_connected
+                make = {"ring+chords": ring_with_chords, "random": random_strongly_connected,
+                        "ring": lambda n, **kw: ring_with_chords(n, chords=0, **kw)}[shape]
                 data = make(n, order=order, t_end=t_end, seed=n)
                 configs.append((shape, n, order, coupling, write_topology(tmp, data)))
         runs = []
@@ -359,6 +362,14 @@ def main() -> None:
             runs.append({"shape": shape, "agents": n, "order": order, "coupling": coupling,
                          "reps": repeat(reps, lambda p=path, e=extra: launch(p, *e))})
         results["lockstep"] = runs
+
+        log("floor on agentd's graphs")
+        graphs = {(shape, n): path for shape, n, order, coupling, path in configs
+                  if order == 1 and coupling == "exact"}
+        results["floor_on_graph"] = [
+            {"shape": shape, "agents": n, "reps": repeat(reps, lambda n=n, p=path: floor(
+                n, rounds_for[n], "--graph", str(p)))}
+            for (shape, n), path in graphs.items()]
 
         log("observer")
         n_obs = 16
@@ -478,6 +489,8 @@ def targets(r: dict) -> list[dict]:
     if 64 in floor_rate:
         add("exact lockstep / floor, N = 64 (ring with chords)", ratio(64, "ring+chords"),
             0.50, False)
+        add("exact lockstep / floor, N = 64 (ring: the floor's own graph)", ratio(64, "ring"),
+            0.50, False)
     for c in r.get("paper", []):
         add(f"paper case {c['order']} end to end, recorded, exact [s]",
             _median([x["wall_s"] for x in c["reps"]]), 15.0 if c["order"] == 1 else 25.0, True)
@@ -525,24 +538,51 @@ def write_markdown(r: dict, path: Path) -> None:
                      f"{fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} | "
                      f"{fmt(stats([x['rss_mb'] for x in reps]))} |")
 
+    graph_rate = {}
+    if r.get("floor_on_graph"):
+        lines += ["", "### 1b. The floor on agentd's graphs", "",
+                  "The same floor, but each member listens to its agent's in-neighbours in "
+                  "the topology that section 2 runs (`tools/floor.py --graph`): agentd's "
+                  "subscriptions and lockstep without agentd. Ratio: over the ring floor at "
+                  "the same N.", "",
+                  "| graph | N | rounds | agent-stages/s | ratio to the ring floor | "
+                  "CPU us per agent-stage |", "|---|---|---|---|---|---|"]
+        for g in r["floor_on_graph"]:
+            reps = [x for x in g["reps"] if "failed" not in x]
+            if not reps:
+                lines.append(f"| {g['shape']} | {g['agents']} | failed: "
+                             f"{g['reps'][0]['failed']} | | | |")
+                continue
+            rate = stats([x["agent_stages_per_s"] for x in reps])
+            graph_rate[(g["shape"], g["agents"])] = rate["median"]
+            lines.append(
+                f"| {g['shape']} | {g['agents']} | {reps[0]['rounds']} | {fmt(rate)} | "
+                f"{rate['median'] / floor_rate[g['agents']]:.2f} | "
+                f"{fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} |")
+
     lines += ["", "## 2. agentd lockstep through the launcher", "",
               "Ratio: agentd's agent-stage exchanges per second over the floor's at the same "
-              "N (for `hold`, one exchange per step). Steps/s are RK4 steps of the whole "
+              "N (for `hold`, one exchange per step); the last ratio is over the floor on "
+              "the same graph (1b). Steps/s are RK4 steps of the whole "
               "system per second of run time, from the last agent past its start barrier to "
               "the last one done (the floor is timed once all its members are up).", "",
               "| graph | N | order | coupling | steps/s | agent-steps/s | agent-stages/s | "
-              "ratio to floor | CPU us per agent-stage | RSS MB per agent |",
-              "|---|---|---|---|---|---|---|---|---|---|"]
+              "ratio to floor | CPU us per agent-stage | RSS MB per agent | "
+              "ratio to the floor on its graph |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for run in r["lockstep"]:
         reps = run["reps"]
         stage_rate = stats([x["agent_stages_per_s"] for x in reps])
         ratio = stats([x["agent_stages_per_s"] / floor_rate[run["agents"]] for x in reps])
+        on_graph = graph_rate.get((run["shape"], run["agents"]))
         lines.append(
             f"| {run['shape']} | {run['agents']} | {run['order']} | {run['coupling']} | "
             f"{fmt(stats([x['steps_per_s'] for x in reps]))} | "
             f"{fmt(stats([x['agent_steps_per_s'] for x in reps]))} | {fmt(stage_rate)} | "
             f"{fmt(ratio, 2)} | {fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} | "
-            f"{fmt(stats([x['rss_mb'] for x in reps]))} |")
+            f"{fmt(stats([x['rss_mb'] for x in reps]))} | "
+            + (f"{fmt(stats([x['agent_stages_per_s'] / on_graph for x in reps]), 2)} |"
+               if on_graph else " |"))
 
     lines += ["", "### Start-up: launch to the last agent past its start barrier", "",
               "| N | seconds |", "|---|---|"]

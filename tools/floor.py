@@ -4,10 +4,12 @@ lockstep (no mathematics, no recording), with agentd's session settings and code
     python tools/floor.py --agents 4 --rounds 20000
         [--recv fifo|ring|ring-poll|queue|asyncio|direct] [--express | --no-express]
         [--lowlatency] [--runtime RON|default] [--placement auto|split|spread|none]
-        [--links unix|tcp] [--hub-routed]
+        [--links unix|tcp] [--hub-routed] [--graph TOPOLOGY.toml]
 
-Process i listens to process i-1 only. In every round each process publishes a stage record
-(agentd.formats.wire, step = round) and waits for its neighbour's record of the same round.
+Process i listens to process i-1 only (or, with `--graph`, to its agent's in-neighbours in a
+topology file: agentd's subscriptions without agentd). In every round each process
+publishes a stage record (agentd.formats.wire, step = round) and waits for its
+neighbours' records of the same round.
 Prints one JSON line: agent-stage exchanges per second and CPU microseconds per agent-stage
 (all threads of the ring's processes).
 Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv), `ring` (Zenoh ring channel,
@@ -80,10 +82,11 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     session = open_session(NetworkOptions(connect=(connect,), listen=listen,
                                           mode="client" if opts.hub_routed else "peer",
                                           tuning=tuning(opts)))
-    pub = session.declare_publisher(f"floor/{run}/{i}", express=opts.express,
+    me, senders = in_neighbours(i, n, opts.graph)
+    pub = session.declare_publisher(f"floor/{run}/{me}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
-    left = f"floor/{run}/{(i - 1) % n}"
-    me, sender = str(i), str((i - 1) % n)
+    sender = senders[0]
+    left = f"floor/{run}/{sender}"
     pending: set[int] = set()
     loop = asyncio.new_event_loop()
     wake: dict[str, asyncio.Future | None] = {"future": None}
@@ -108,6 +111,11 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     else:
         sub = session.declare_subscriber(
             left, lambda s: loop.call_soon_threadsafe(deliver, s.payload.to_bytes()))
+    # The other in-neighbours (--graph), each on its own ring, as agentd's subscriptions.
+    lanes = [(sender, sub, pending)] + [
+        (j, session.declare_subscriber(f"floor/{run}/{j}",
+                                       zenoh.handlers.RingChannel(1 << 10)), set())
+        for j in senders[1:]]
     direct = {"next": 0, "lock": threading.Lock(), "done": threading.Event()}
 
     def on_zenoh_thread(raw: bytes) -> None:      # direct mode: the round on Zenoh's thread
@@ -124,19 +132,24 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     token = session.liveliness().declare_token(f"floor/{run}/ready/{i}")
     wait_for_members(session, run, n)
 
+    received = [0]              # records decoded by the blocking receivers
+
     def blocking() -> None:
         for r in range(rounds):
             pub.put(wire.encode_stage(me, r, 0, 1.0, 0.0))
-            while r not in pending:
-                if recv == "ring-poll":
-                    sample = sub.try_recv()
-                    if sample is None:
-                        continue
-                    raw = sample.payload.to_bytes()
-                else:
-                    raw = sub.recv().payload.to_bytes() if recv != "queue" else inbox.get()
-                pending.add(wire.decode_stage(raw, sender).step)
-            pending.discard(r)
+            for j, lane, seen in lanes:          # block on the first lane still missing r
+                while r not in seen:
+                    if recv == "ring-poll":
+                        sample = lane.try_recv()
+                        if sample is None:
+                            continue
+                        raw = sample.payload.to_bytes()
+                    else:
+                        raw = lane.recv().payload.to_bytes() if recv != "queue" \
+                            else inbox.get()
+                    seen.add(wire.decode_stage(raw, j).step)
+                    received[0] += 1
+                seen.discard(r)
 
     async def with_asyncio() -> None:
         for r in range(rounds):
@@ -158,11 +171,24 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
     time.sleep(0.2)   # the right neighbour still needs our last message
     token.undeclare()
+    for _, lane, _ in lanes[1:]:
+        lane.undeclare()
     sub.undeclare()
     pub.undeclare()
     session.close()
-    return {"wall_s": wall, "cpu_s": cpu,
+    return {"wall_s": wall, "cpu_s": cpu, "received": received[0],
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
+
+
+def in_neighbours(i: int, n: int, graph: str | None) -> tuple[str, list[str]]:
+    """Member i's name and the members it listens to: i-1 on the ring, or agent i's
+    in-neighbours in the topology file (read with agentd's own parser)."""
+    if graph is None:
+        return str(i), [str((i - 1) % n)]
+    from agentd.formats.topology import load
+    topo = load(graph)
+    me = topo.agents[i].id
+    return me, [j for j, _ in topo.graph.in_neighbours(me)]
 
 
 def tuning(opts: argparse.Namespace) -> str | None:
@@ -174,8 +200,14 @@ def tuning(opts: argparse.Namespace) -> str | None:
 
 def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | None = None
          ) -> dict:
-    """Run the floor once; figures over all members (opts: the command line's levers)."""
+    """Run the floor once; figures over all members (opts: the command line's levers;
+    with opts.graph, the topology file's agents and in-neighbours instead of a ring of n)."""
     opts = opts or parser().parse_args([])
+    if opts.graph is not None:                # the file's agents, whatever n says
+        if recv not in ("ring", "fifo", "ring-poll"):
+            raise SystemExit("floor: --graph takes --recv ring, fifo or ring-poll")
+        from agentd.formats.topology import load
+        n = len(load(opts.graph).agents)
     opts.placement = resolve(opts.placement, n, MESH_LIMIT)
     placed = [child_environment(i, opts.placement, "agent", n) for i in range(n)]
     if opts.express is None:                  # as the launcher would set it for agents
@@ -189,7 +221,8 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     flags = [*(["--express"] if opts.express else ["--no-express"]),
              *(["--lowlatency"] if opts.lowlatency else []),
              *(["--unix-dir", private] if private else []),
-             *(["--hub-routed"] if opts.hub_routed else [])]
+             *(["--hub-routed"] if opts.hub_routed else []),
+             *(["--graph", opts.graph] if opts.graph else [])]
     env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
     if opts.runtime:
         env["ZENOH_RUNTIME"] = ONE_WORKER if opts.runtime == "one-worker" else opts.runtime
@@ -213,7 +246,8 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
             "runtime": opts.runtime or "zenoh", "placement": opts.placement,
             "links": opts.links, "hub_routed": opts.hub_routed,
-            "agents": n, "rounds": rounds, "wall_s": wall,
+            "graph": opts.graph, "agents": n, "rounds": rounds, "wall_s": wall,
+            "received": sum(r["received"] for r in results),
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
             "rss_mb": max(r["rss_mb"] for r in results)}
@@ -255,6 +289,8 @@ def parser() -> argparse.ArgumentParser:
                         "(default auto: split up to MESH_LIMIT members, none above)")
     p.add_argument("--links", choices=["unix", "tcp"], default="unix",
                    help="Unix sockets in a private directory (as agentd) or loopback TCP")
+    p.add_argument("--graph", help="listen as the agents of this topology file do (its "
+                   "in-neighbours; --agents is taken from the file) instead of a ring")
     p.add_argument("--unix-dir", help=argparse.SUPPRESS)
     p.add_argument("--timeout", type=float, default=300.0,
                    help="seconds the whole ring may take (default 300)")
