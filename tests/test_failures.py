@@ -78,6 +78,30 @@ def test_lost_stage_values_are_recovered_and_the_run_is_bit_identical(path, tmp_
     assert_equals_reference(data, topo, rec)
 
 
+def test_late_stage_values_are_not_fetched_again_and_again(tmp_path):
+    """Every agent holds every 16th stage value 0.12 s before sending it: late, not lost.
+    A recovery nudge after a fixed 50 ms fetched each of them from the sender's window and
+    then dropped it as stale when it landed (1-2 fetches per held value, measured before
+    the patience was adaptive); the patience grows instead, and the run stays
+    bit-identical."""
+    topo = with_overrides(load(FIRST), t_end=2.0)
+    result, data = launch(FIRST, tmp_path, "--t-end", "2", "--test-publish-pause", "0.12")
+    assert result.returncode == 1, result.stderr            # 2 s: not at consensus yet
+    assert "Traceback" not in result.stderr
+    agents = data["agents"].values()
+    held = len(topo.agents) * (4 * topo.settings.n_steps + 1) // 16
+    needless = sum(a["recovered_needlessly"] for a in agents)
+    # Fixed 50 ms: 305 of 200 (measured). Adaptive: 2-3 per agent and 3.7 s of decay.
+    assert 1 <= needless < held / 2, [(a["recovered"], a["recovered_needlessly"])
+                                      for a in agents]
+    # Each needless fetch is a value that also landed as sent, dropped as stale; nothing
+    # else was dropped but such second copies.
+    assert sum(a["drop_reasons"]["stale tag"] for a in agents) >= needless
+    assert all(n == 0 for a in agents for reason, n in a["drop_reasons"].items()
+               if reason not in ("stale tag", "duplicate tag"))
+    assert_equals_reference(data, topo)
+
+
 def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
     """Tens of thousands of well-formed (and malformed) stage messages on agent 1's key,
     which agent 4 listens to, from a separate Zenoh session, while the run goes on."""

@@ -34,6 +34,7 @@ from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
+from agentd.runtime.patience import Patience
 from agentd.runtime.placement import express_stages, pin_lockstep_thread
 from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
@@ -42,7 +43,11 @@ from agentd.runtime.zenoh_config import NetworkOptions, open_session
 EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
 WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
-RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window
+RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window;
+RECOVERY_MAX_S = 1.0          # longer while values come late, not lost (patience.py)
+RECOVERY_HALF_LIFE_S = 5.0
+NUDGE_MEMORY = 4096           # (sender, tag) fetched by nudges, to recognise needless ones
+PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
 FETCH_TIMEOUT_S = 1.0
 WATCH_TICK_S = 0.02          # control-plane tick: queries, nudges, progress, stalls
 IDLE_TICK_S = 0.1            # the same while the lockstep runs and nobody asks
@@ -69,6 +74,7 @@ class AgentOptions:
     end_timeout: float = 30.0
     progress_interval: float = 0.5
     drop_fraction: float = 0.0   # testing only: discard this share of received stage values
+    publish_pause: float = 0.0   # testing only: hold every 16th own stage value this long
     run_dir: str | None = None   # checkpoints go to <run_dir>/agent-<id>/; None: none
     resume: bool = False         # start from the newest valid checkpoint there
     tolerate_departures: bool = False   # restart policy on: a neighbour may leave and return
@@ -86,6 +92,8 @@ class Agent:
         self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
                                     spill=spill)
         self.recovered = 0               # stage values fetched from a sender's window
+        self.recovered_needlessly = 0    # ... by a nudge, and then also arrived as sent
+        self._nudge_fetched: set[tuple[str, int]] = set()
         self._failure: BaseException | None = None
         self._recover_due = False
         self._discard = _Discarder(opts.drop_fraction, agent_id)
@@ -212,6 +220,9 @@ class Agent:
     def _drive(self) -> None:
         node, me, rings = self.node, self.id, self._rings
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
+        if self.opts.publish_pause > 0:
+            put = _Holder(put, self.opts.publish_pause)
+        nudge_fetched = self._nudge_fetched
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard if self.opts.drop_fraction > 0 else None
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
@@ -236,16 +247,18 @@ class Agent:
                 if payload == WAKE:
                     if self._recover_due:
                         self._recover_due = False
-                        self._fetch(j, node.tag)
+                        self._fetch(j, node.tag, nudge=True)
                 elif discard is None or not discard(payload):
                     try:
                         value = decode(payload, j)
                     except wire.WireError as exc:
                         node.refuse(exc.reason)
                     else:
-                        node.deliver(j, value)
+                        reason = node.deliver(j, value)
                         if node.conflict is not None:
                             raise ConflictingValues(self._conflict_text())
+                        if reason is not None and nudge_fetched and reason == "stale tag":
+                            self._note_twin(j, value.step * STAGES + value.stage)
                         if (value.step * STAGES + value.stage > node.tag
                                 and gap_fetched != node.tag and node.waits_after_gap(j)):
                             gap_fetched = node.tag          # once per awaited tag: a flood
@@ -256,9 +269,17 @@ class Agent:
             if every and node.tag % every == 0 and node.tag <= final:
                 self._checkpoints.put((node.step, node.snapshot()))
 
-    def _fetch(self, j: str, tag: int, count: int = wire.MAX_PER_QUERY) -> int:
+    def _note_twin(self, j: str, tag: int) -> None:
+        """A stale value arrived as sent: needless if a nudge had already fetched it."""
+        if (j, tag) in self._nudge_fetched:
+            self._nudge_fetched.discard((j, tag))
+            self.recovered_needlessly += 1
+
+    def _fetch(self, j: str, tag: int, count: int = wire.MAX_PER_QUERY,
+               nudge: bool = False) -> int:
         """Ask in-neighbour j's served window for `count` values from `tag` on (lockstep
-        thread); returns how many were new."""
+        thread); returns how many were new. A nudge's fetches are remembered (bounded) so
+        that their twins arriving later are recognised (patience.py)."""
         got = 0
         replies = self.session.get(
             f"{wire.window_key(self.opts.run_id, j)}/**?{wire.window_parameters(tag, count)}",
@@ -274,6 +295,10 @@ class Agent:
             if self.node.deliver(j, value) is None:
                 self.recovered += 1
                 got += 1
+                if nudge:
+                    if len(self._nudge_fetched) >= NUDGE_MEMORY:
+                        self._nudge_fetched.clear()
+                    self._nudge_fetched.add((j, value.step * STAGES + value.stage))
             if self.node.conflict is not None:
                 raise ConflictingValues(self._conflict_text())
         return got
@@ -309,12 +334,14 @@ class Agent:
         node, opts = self.node, self.opts
         last_tag, since, nudged = -1, loop.time(), loop.time()
         busy = True
+        patience = Patience(RECOVERY_AFTER_S, RECOVERY_MAX_S, RECOVERY_HALF_LIFE_S)
         while True:
             # Tick fast while queries come in or the lockstep waits, slowly while it runs.
             await asyncio.sleep(WATCH_TICK_S if busy else IDLE_TICK_S)
             answered = self._serve()
             self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
+            wait_s = patience.update(self.recovered_needlessly, now)
             tag = node.tag
             busy = bool(answered) or tag == last_tag
             if tag != last_tag:
@@ -325,7 +352,7 @@ class Agent:
                     f"no stage value from {node.missing()!r} for step {step} stage "
                     f"{stage} within {opts.stall_timeout:g} s"))
                 return
-            elif now - nudged > RECOVERY_AFTER_S and (j := node.missing()) is not None:
+            elif now - nudged > wait_s and (j := node.missing()) is not None:
                 nudged = now
                 self._recover_due = True
                 self._wake(j)
@@ -397,7 +424,8 @@ class Agent:
         node = self.node
         emit("result", id=self.id, state=node.state, steps=node.integrator.step,
              dropped=node.dropped, drop_reasons=node.drop_reasons,
-             recovered=self.recovered, discarded=self._discard.count,
+             recovered=self.recovered, recovered_needlessly=self.recovered_needlessly,
+             discarded=self._discard.count,
              resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
              run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
              cpu_s=time.process_time() - cpu0,
@@ -419,6 +447,21 @@ class _Discarder:
             return False
         self.count += 1
         return True
+
+
+class _Holder:
+    """Testing aid: holds every PAUSE_EVERY-th stage value for `seconds` after it entered
+    the served window and before it is sent, as a slow link or a starved CPU would: the
+    value comes late but is not lost."""
+
+    def __init__(self, put, seconds: float) -> None:
+        self.put, self.seconds, self.count = put, seconds, 0
+
+    def __call__(self, payload: bytes) -> None:
+        self.count += 1
+        if self.count % PAUSE_EVERY == 0:
+            time.sleep(self.seconds)
+        self.put(payload)
 
 
 def main(topo: Topology, agent_id: str, opts: AgentOptions, net: NetworkOptions) -> int:

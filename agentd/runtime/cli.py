@@ -37,7 +37,8 @@ OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
 TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction", "run_dir")
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction", "test_publish_pause",
+                      "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 
@@ -130,6 +131,10 @@ def _parser() -> argparse.ArgumentParser:
         # Testing only: agents discard this share of received stage values (recovered from
         # the senders' windows), as a lossy link would.
         sp.add_argument("--test-drop-fraction", type=fraction, default=None,
+                        help=argparse.SUPPRESS)
+        # Testing only: agents hold every 16th own stage value this long before sending it
+        # (late, not lost), as a slow link or a starved CPU would.
+        sp.add_argument("--test-publish-pause", type=seconds, default=None,
                         help=argparse.SUPPRESS)
 
     def force(sp: argparse.ArgumentParser) -> None:
@@ -486,6 +491,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
                               start_timeout=args.start_timeout,
                               drop_fraction=args.test_drop_fraction or 0.0,
+                              publish_pause=args.test_publish_pause or 0.0,
                               run_dir=args.run_dir, resume=args.resume,
                               tolerate_departures=(topo.settings.restart == "on-failure"
                                                    or args.resume))
