@@ -43,14 +43,17 @@ from agentd.runtime.zenoh_config import NetworkOptions, open_session
 EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
 WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
-RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window;
-RECOVERY_MAX_S = 1.0          # longer while values come late, not lost (patience.py)
+RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window,
+RECOVERY_MAX_S = 1.0          # or up to this long while values come late (patience.py)
 RECOVERY_HALF_LIFE_S = 5.0
 NUDGE_MEMORY = 4096           # (sender, tag) fetched by nudges, to recognise needless ones
+NUDGE_FETCH = 8               # values a nudge asks for: a late value's successors are late
+                              # too (64 of them were fetched again on a ring of 64 agents);
+                              # a gap (a later value in) still asks for wire.MAX_PER_QUERY
 PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
 FETCH_TIMEOUT_S = 1.0
-WATCH_TICK_S = 0.02          # control-plane tick: queries, nudges, progress, stalls
-IDLE_TICK_S = 0.1            # the same while the lockstep runs and nobody asks
+WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
+IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
 
 
 class NeighbourLost(RuntimeError):
@@ -247,7 +250,7 @@ class Agent:
                 if payload == WAKE:
                     if self._recover_due:
                         self._recover_due = False
-                        self._fetch(j, node.tag, nudge=True)
+                        self._fetch(j, node.tag, NUDGE_FETCH, nudge=True)
                 elif discard is None or not discard(payload):
                     try:
                         value = decode(payload, j)
@@ -333,18 +336,17 @@ class Agent:
         loop = asyncio.get_running_loop()
         node, opts = self.node, self.opts
         last_tag, since, nudged = -1, loop.time(), loop.time()
-        busy = True
+        delay = WATCH_TICK_S
         patience = Patience(RECOVERY_AFTER_S, RECOVERY_MAX_S, RECOVERY_HALF_LIFE_S)
         while True:
-            # Tick fast while queries come in or the lockstep waits, slowly while it runs.
-            await asyncio.sleep(WATCH_TICK_S if busy else IDLE_TICK_S)
+            await asyncio.sleep(delay)
             answered = self._serve()
             self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
             wait_s = patience.update(self.recovered_needlessly, now)
             tag = node.tag
-            busy = bool(answered) or tag == last_tag
-            if tag != last_tag:
+            waiting = tag == last_tag
+            if not waiting:
                 last_tag, since, nudged = tag, now, now
             elif now - since > opts.stall_timeout:
                 step, stage = divmod(tag, STAGES)
@@ -356,6 +358,15 @@ class Agent:
                 nudged = now
                 self._recover_due = True
                 self._wake(j)
+            # The next tick: soon while queries come in; while the lockstep waits, when the
+            # next nudge is due (not every 20 ms: 64 waiting agents on 2 CPUs spent a third
+            # of a CPU ticking); else the slow tick.
+            if answered:
+                delay = WATCH_TICK_S
+            elif waiting:
+                delay = min(IDLE_TICK_S, max(WATCH_TICK_S, nudged + wait_s - now))
+            else:
+                delay = IDLE_TICK_S
 
     async def _integrate(self) -> None:
         self._running = True
