@@ -1,7 +1,7 @@
 """agentd benchmarks, measured against a floor measured in the same run.
 
-    python tools/bench.py            # about 15 minutes on a 2-core machine
-    python tools/bench.py --quick    # under a minute: 1 repetition, small sizes
+    python tools/bench.py            # 10-30 minutes on a 2-core machine
+    python tools/bench.py --quick    # 3-8 minutes: 1 repetition, small sizes
     python tools/bench.py --full     # more graphs at N = 16, 64; the paper's cases 3 times
     python tools/bench.py --quick --json summary.json   # the JSON has a `targets` list
 
