@@ -206,8 +206,12 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     if opts.graph is not None:                # the file's agents, whatever n says
         if recv not in ("ring", "fifo", "ring-poll"):
             raise SystemExit("floor: --graph takes --recv ring, fifo or ring-poll")
-        from agentd.formats.topology import load
-        n = len(load(opts.graph).agents)
+        from agentd.formats.topology import TopologyError, load
+        try:
+            n = len(load(opts.graph).agents)
+        except (OSError, TopologyError) as exc:   # one line per problem, exit 2
+            print(f"floor: --graph: {exc}", file=sys.stderr)
+            raise SystemExit(2) from None
     opts.placement = resolve(opts.placement, n, MESH_LIMIT)
     placed = [child_environment(i, opts.placement, "agent", n) for i in range(n)]
     if opts.express is None:                  # as the launcher would set it for agents

@@ -63,6 +63,7 @@ def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
 
 seconds = _number_in(0.0, MAX_TIMEOUT_S, low_open=True, high_open=False, unit=" s")
 fraction = _number_in(0.0, 1.0, low_open=False, high_open=True)
+pause = _number_in(0.0, 5.0, low_open=True, high_open=False, unit=" s")  # < stall timeout
 
 
 def count(text: str) -> int:
@@ -134,7 +135,7 @@ def _parser() -> argparse.ArgumentParser:
                         help=argparse.SUPPRESS)
         # Testing only: agents hold every 16th own stage value this long before sending it
         # (late, not lost), as a slow link or a starved CPU would.
-        sp.add_argument("--test-publish-pause", type=seconds, default=None,
+        sp.add_argument("--test-publish-pause", type=pause, default=None,
                         help=argparse.SUPPRESS)
 
     def force(sp: argparse.ArgumentParser) -> None:
