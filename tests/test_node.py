@@ -10,7 +10,13 @@ import pytest
 from agentd.core.memory_network import Deadlock, Faults, MemoryNetwork
 from agentd.core.node import DROP_REASONS, AgentNode, StageValue, build_node
 from agentd.core.reference import simulate
-from agentd.core.schedule import EXCHANGES, exchanges_per_run, final_tag, point
+from agentd.core.schedule import (
+    EXCHANGES,
+    exchanges_among,
+    exchanges_per_run,
+    final_tag,
+    point,
+)
 from agentd.formats.topology import load, with_overrides
 
 from conftest import FIRST, SECOND
@@ -38,6 +44,21 @@ def test_schedule_has_one_definition_with_a_final_signal_only_point():
     assert [p.exchange for p in hold] == [True, False, False, False] * 3 + [True]
     assert EXCHANGES["hold"] == (True, False, False, False)
     assert exchanges_per_run(n, "exact") == 13 and exchanges_per_run(n, "hold") == 4
+
+
+def test_a_chunk_of_tags_holds_as_many_values_as_it_has_exchange_points():
+    """What a resumed agent expects from a full chunk of a sender's window (agent.py)."""
+    n = 100                                                   # final tag 400
+    assert exchanges_among(0, 64, n, "exact") == 64
+    assert exchanges_among(0, 64, n, "hold") == 16
+    assert exchanges_among(1, 64, n, "hold") == 16            # tags 4, 8, .., 64
+    assert exchanges_among(3, 2, n, "hold") == 1 and exchanges_among(1, 3, n, "hold") == 0
+    assert exchanges_among(390, 64, n, "exact") == 11         # 390..400, the final point
+    assert exchanges_among(397, 64, n, "hold") == 1           # the final point only
+    assert exchanges_among(401, 64, n, "exact") == 0
+    for coupling in ("exact", "hold"):
+        assert exchanges_among(0, final_tag(n) + 1, n, coupling) == \
+            exchanges_per_run(n, coupling)
 
 
 @pytest.mark.parametrize("path", [FIRST, SECOND])

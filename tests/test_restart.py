@@ -66,13 +66,14 @@ def pids_of(run_id: str, role: str) -> list[int]:
             and "\0launch\0" not in Path(f"/proc/{p}/cmdline").read_text()]
 
 
-def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int) -> tuple[int, str, dict]:
+def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int, t_end: float
+               ) -> tuple[int, str, dict]:
     """Launch with --restart on-failure; at random steps kill -9 three agents and the
     observer, and SIGSTOP an agent (the launcher kills and restarts it after 5 s of silence,
     before the 10 s Zenoh lease would have dropped it)."""
     rng = random.Random(seed)
     run_id = f"restart-{os.getpid()}-{seed}"
-    topo = load(path)
+    topo = with_overrides(load(path), t_end=t_end)
     n = topo.settings.n_steps
     plan = sorted(rng.sample(range(n // 10, 8 * n // 10, 97), 5))
     victims = [("agent", "1"), ("agent", "3"), ("observer", ""), ("agent", "2"),
@@ -81,7 +82,7 @@ def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int) -> tuple[int, 
     proc = subprocess.Popen(
         [sys.executable, "-m", "agentd", "launch", str(path), "--restart", "on-failure",
          "--record", str(tmp_path / "r.rrd"), "--json", str(out), "--run-id", run_id,
-         "--run-dir", str(tmp_path / "run"), *args],
+         "--run-dir", str(tmp_path / "run"), "--t-end", str(t_end), *args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     log = []
     deadline = time.monotonic() + 400
@@ -120,21 +121,59 @@ def assert_bit_identical(topo, data: dict, rec: Path) -> None:
 
 @pytest.mark.process
 @pytest.mark.slow
-@pytest.mark.parametrize(("path", "args"), [(FIRST, ()), (SECOND, ("--coupling", "hold"))],
+@pytest.mark.parametrize(("path", "args", "t_end"),
+                         [(FIRST, (), 100.0), (SECOND, ("--coupling", "hold"), 150.0)],
                          ids=["case1-exact", "case2-hold"])
-def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, tmp_path):
-    code, log, data = faulty_run(path, tmp_path, *args, seed=len(args))
+def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, t_end, tmp_path):
+    """Case 1 over 100 s (consensus within 1e-3 from t = 92.6 s on), case 2 over 150 s:
+    long enough for five faults and short enough for the suite's budget."""
+    code, log, data = faulty_run(path, tmp_path, *args, seed=len(args), t_end=t_end)
     # hold moves the consensus point by 1.8e-3, beyond the 1e-3 tolerance (README, hold)
     reached = not args
     assert code == (0 if reached else 1), log
     assert log.count("restarting it") == 5, log
     assert "silent for" in log and "Traceback" not in log
     assert data["status"] == ("reached" if reached else "not-reached")
-    topo = load(path)
+    topo = with_overrides(load(path), t_end=t_end)
     if args:
         topo = with_overrides(topo, coupling="hold")
     assert_bit_identical(topo, data, tmp_path / "r.rrd")
     assert not list((tmp_path / "run").glob("agent-*/ckpt-*")), "checkpoints left"
+
+
+@pytest.mark.process
+def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_coupling(tmp_path):
+    """Under hold coupling a chunk of 64 tags holds 16 values. Agent 2 is killed 0.5 s after
+    its checkpoint at step 3000; resumed, it fetches the whole gap from its in-neighbours'
+    windows chunk by chunk, instead of taking one chunk and waiting for the rest one nudge
+    at a time (before 2026-12-18: 15-20 steps/s for up to a minute). The run ends
+    bit-identical."""
+    run_id = f"hold-resume-{os.getpid()}"
+    topo = with_overrides(load(FIRST), t_end=60.0, coupling="hold", checkpoint_every=3000)
+    out, run_dir = tmp_path / "r.json", tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(FIRST), "--t-end", "60", "--coupling",
+         "hold", "--checkpoint-every", "3000", "--restart", "on-failure", "--run-id", run_id,
+         "--run-dir", str(run_dir), "--json", str(out), "--quiet"],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    marker = checkpoint.path_for(checkpoint.agent_dir(run_dir, "2"), 3000)
+    deadline = time.monotonic() + 60
+    while not marker.exists():
+        assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint at 3000"
+        time.sleep(0.02)
+    time.sleep(0.5)
+    os.kill(pids_of(run_id, "--id\x002\x00")[0], signal.SIGKILL)
+    _, err = proc.communicate(timeout=120)
+    assert proc.returncode == 1, err                      # 60 s: consensus not reached yet
+    assert "agent 2 was killed by signal 9; restarting it" in err
+    data = json.loads(out.read_text())
+    agent = data["agents"]["2"]
+    assert agent["resumed_from"] == 3000, agent
+    assert agent["recovered"] >= 50, agent                # 0.5 s of steps: several chunks
+    assert agent["recovered_by_nudge"] < agent["recovered"] / 4, agent
+    reference = simulate(topo)
+    for a in topo.agents:
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id], a.id
 
 
 @pytest.mark.process

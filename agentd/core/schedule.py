@@ -50,3 +50,10 @@ def point(tag: int, n_steps: int, coupling: str) -> Point:
 def exchanges_per_run(n_steps: int, coupling: str) -> int:
     """Stage values one agent publishes in a whole run."""
     return n_steps * sum(EXCHANGES[coupling]) + 1
+
+
+def exchanges_among(first: int, count: int, n_steps: int, coupling: str) -> int:
+    """Exchange points among the `count` tags from `first` on (up to the final point): how
+    many stage values a sender's window holds for them once the sender is past them."""
+    last = min(first + count, final_tag(n_steps) + 1)
+    return sum(point(tag, n_steps, coupling).exchange for tag in range(max(first, 0), last))

@@ -30,7 +30,7 @@ import zenoh
 
 from agentd.core.closed_loop import NonFiniteState
 from agentd.core.node import AgentNode, build_node
-from agentd.core.schedule import STAGES
+from agentd.core.schedule import STAGES, exchanges_among
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
@@ -47,7 +47,7 @@ RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender'
 RECOVERY_MAX_S = 1.0          # or up to this long while values come late (patience.py)
 RECOVERY_HALF_LIFE_S = 5.0
 NUDGE_MEMORY = 4096           # (sender, tag) fetched by nudges, to recognise needless ones
-NUDGE_FETCH = 8               # values a nudge asks for: a late value's successors are late
+NUDGE_FETCH = 8               # tags a nudge asks for: a late value's successors are late
                               # too (64 of them were fetched again on a ring of 64 agents);
                               # a gap (a later value in) still asks for wire.MAX_PER_QUERY
 PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
@@ -95,13 +95,14 @@ class Agent:
         self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
                                     spill=spill)
         self.recovered = 0               # stage values fetched from a sender's window
+        self.recovered_by_nudge = 0      # ... of those, by a nudge (the value was late)
         self.recovered_needlessly = 0    # ... by a nudge, and then also arrived as sent
         self._nudge_fetched: set[tuple[str, int]] = set()
         self._failure: BaseException | None = None
         self._recover_due = False
         self._discard = _Discarder(opts.drop_fraction, agent_id)
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
-        self._catching_up = False
+        self._catching_up: set[str] = set()   # resumed: in-neighbours still to catch up on
         self.resumed_from: int | None = None
         self._next_beat = 0.0
         self.caught_up_wall: float | None = None   # when a resumed agent was back in step
@@ -230,18 +231,24 @@ class Agent:
         discard = self._discard if self.opts.drop_fraction > 0 else None
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
         gap_fetched, final = -1, node.final
+        n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
         while node.tag <= final:
             value = outgoing()
             if value is not None:
                 put(encode(me, value.step, value.stage, value.x, value.v))
             j = missing()
             while j is not None:
-                if self._catching_up:
-                    # Resumed from a checkpoint: take the values we need from the senders'
-                    # windows in chunks until a chunk comes back short (their frontier).
-                    if self._fetch(j, node.tag) < wire.MAX_PER_QUERY:
-                        self._catching_up = False
-                        self.caught_up_wall = time.time()
+                if j in self._catching_up:
+                    # Resumed from a checkpoint: take the values we need from each sender's
+                    # window in chunks of tags until a chunk comes back short of the values
+                    # its tags hold (the sender's frontier; under hold coupling a chunk of
+                    # 64 tags holds 16 values).
+                    tag = node.tag
+                    if self._fetch(j, tag) < exchanges_among(tag, wire.MAX_PER_QUERY,
+                                                             n_steps, coupling):
+                        self._catching_up.discard(j)
+                        if not self._catching_up:
+                            self.caught_up_wall = time.time()
                     j = missing()
                     continue
                 payload = rings[j].recv().payload.to_bytes()
@@ -299,6 +306,7 @@ class Agent:
                 self.recovered += 1
                 got += 1
                 if nudge:
+                    self.recovered_by_nudge += 1
                     if len(self._nudge_fetched) >= NUDGE_MEMORY:
                         self._nudge_fetched.clear()
                     self._nudge_fetched.add((j, value.step * STAGES + value.stage))
@@ -323,7 +331,7 @@ class Agent:
         else:
             self.node.restore(snapshot)
             self.resumed_from = self.node.step
-        self._catching_up = True
+        self._catching_up = set(self.in_nbrs)
         emit("resumed", id=self.id, step=self.resumed_from or 0)
 
     def _conflict_text(self) -> str:
@@ -435,7 +443,8 @@ class Agent:
         node = self.node
         emit("result", id=self.id, state=node.state, steps=node.integrator.step,
              dropped=node.dropped, drop_reasons=node.drop_reasons,
-             recovered=self.recovered, recovered_needlessly=self.recovered_needlessly,
+             recovered=self.recovered, recovered_by_nudge=self.recovered_by_nudge,
+             recovered_needlessly=self.recovered_needlessly,
              discarded=self._discard.count,
              resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
              run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
