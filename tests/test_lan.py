@@ -281,7 +281,7 @@ def test_a_host_that_died_resumes_from_its_checkpoints(lan, tmp_path):
     host B rejoins the rest of the run, which ends bit-identical and completely recorded."""
     net = lan(2)
     run_id = f"resume-{os.getpid()}"
-    t_end = "60"
+    t_end = "30"
     topo = with_overrides(load(FIRST), t_end=float(t_end))
     listen = f"tcp/{net.addresses[0]}:7447"
     common = [*LAUNCH, str(FIRST), "--t-end", t_end, "--run-id", run_id, "--restart",

@@ -50,13 +50,13 @@ def test_launch_simulate_and_check_write_one_schema(tmp_path):
 @pytest.mark.slow
 def test_the_error_estimate_is_within_a_factor_2_of_the_true_error(tmp_path):
     """Paper case 1 over its transient (t_end = 20 s): Richardson's estimate from dt/2
-    against the error measured with dt/16."""
+    against the error measured with dt/8 (whose own error is 8^4 = 4096 times smaller)."""
     topo = with_overrides(load(FIRST), t_end=20.0)
     coarse = reference.simulate(topo)
     estimate = accuracy.estimate(topo, coarse)
     fine = reference.simulate(replace(topo, settings=replace(topo.settings,
-                                                             dt=topo.settings.dt / 16)))
-    true = max(abs(c - fine.samples[a.id].columns["x"][16 * n])
+                                                             dt=topo.settings.dt / 8)))
+    true = max(abs(c - fine.samples[a.id].columns["x"][8 * n])
                for a in topo.agents
                for n, c in enumerate(coarse.samples[a.id].columns["x"]))
     assert true > 1e-4                                        # RK4's error is visible here
