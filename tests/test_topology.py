@@ -78,6 +78,9 @@ CASES = {
     "t_end off the grid": (set_in(["run", "t_end"], 1.005), ["run.t_end", "whole number"]),
     "bad coupling": (set_in(["run", "coupling"], "fast"), ["run.coupling", "must be one of"]),
     "bad id": (set_in(["agents", 0, "id"], "a/b"), ["agents[0]", "id"]),
+    "restart without checkpoints": (
+        lambda d: d["run"].update(restart="on-failure", checkpoint_every=0),
+        ["[run]", "run.checkpoint_every", ">= 1 with restart = on-failure"]),
 }
 
 
@@ -141,6 +144,9 @@ def test_controller_spec_carries_no_hidden_plant_parameters():
     (["--zenoh-config", "/nonexistent.json5"], "--zenoh-config: file not found"),
     (["--run-id", "a/b"], "--run-id"),
     (["--connect", "not-an-endpoint"], "--connect"),
+    (["--restart", "on-failure", "--checkpoint-every", "0"],
+     "--checkpoint-every: must be >= 1 with restart = on-failure"),
+    (["--checkpoint-every", "100001"], "--checkpoint-every: must be an integer in 0..100000"),
 ])
 def test_bad_command_line_exits_2_before_any_process_starts(args, expected):
     t0 = time.perf_counter()

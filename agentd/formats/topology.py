@@ -353,6 +353,13 @@ def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
         c.fail(where, "run.t_end", f"must be a whole number of steps dt={s.dt!r}, "
                                    f"got t_end={s.t_end!r}")
         return None
+    if s.restart == "on-failure" and s.checkpoint_every == 0:
+        # Restarted from t = 0, an agent would need values its neighbours no longer serve:
+        # they would all wait out the 30 s stall timeout and restart from t = 0 too.
+        c.fail(where, "--checkpoint-every" if flag == "--" else "run.checkpoint_every",
+               "must be >= 1 with restart = on-failure (a restarted agent resumes from its "
+               "newest checkpoint), got 0")
+        return None
     return s
 
 
@@ -371,9 +378,11 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
         c.fail("command line", "--coupling", f"must be one of {COUPLINGS}")
     if "restart" in changes and changes["restart"] not in RESTART_POLICIES:
         c.fail("command line", "--restart", f"must be one of {RESTART_POLICIES}")
-    for key in ("checkpoint_every", "max_restarts"):
-        if key in changes and not (isinstance(changes[key], int) and changes[key] >= 0):
-            c.fail("command line", "--" + key.replace("_", "-"), "must be an integer >= 0")
+    for key, most in (("checkpoint_every", 100_000), ("max_restarts", 1000)):
+        if key in changes and not (isinstance(changes[key], int)
+                                   and 0 <= changes[key] <= most):
+            c.fail("command line", "--" + key.replace("_", "-"),
+                   f"must be an integer in 0..{most} (as in [run])")
     if c.problems:
         raise TopologyError(c.problems)
     settings = _check_grid(c, replace(topo.settings, **changes), "command line")
