@@ -143,11 +143,11 @@ def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, t_en
 
 @pytest.mark.process
 def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_coupling(tmp_path):
-    """Under hold coupling a chunk of 64 tags holds 16 values. Agent 2 is killed 0.5 s after
-    its checkpoint at step 3000; resumed, it fetches the whole gap from its in-neighbours'
-    windows chunk by chunk, instead of taking one chunk and waiting for the rest one nudge
-    at a time (before 2026-12-18: 15-20 steps/s for up to a minute). The run ends
-    bit-identical."""
+    """Under hold coupling a chunk of 64 tags holds 16 values. Agent 2 is killed 0.25 s after
+    its checkpoint at step 3000 (3000 steps before the end). Resumed, it fetches the whole
+    gap from its in-neighbours' windows chunk by chunk, instead of taking one chunk and
+    waiting for the rest one nudge at a time (before 2026-12-18: 15-20 steps/s for up to a
+    minute). The run ends bit-identical."""
     run_id = f"hold-resume-{os.getpid()}"
     topo = with_overrides(load(FIRST), t_end=60.0, coupling="hold", checkpoint_every=3000)
     out, run_dir = tmp_path / "r.json", tmp_path / "run"
@@ -161,7 +161,7 @@ def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_couplin
     while not marker.exists():
         assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint at 3000"
         time.sleep(0.02)
-    time.sleep(0.5)
+    time.sleep(0.25)
     os.kill(pids_of(run_id, "--id\x002\x00")[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err                      # 60 s: consensus not reached yet
@@ -169,7 +169,7 @@ def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_couplin
     data = json.loads(out.read_text())
     agent = data["agents"]["2"]
     assert agent["resumed_from"] == 3000, agent
-    assert agent["recovered"] >= 50, agent                # 0.5 s of steps: several chunks
+    assert agent["recovered"] >= 50, agent                # 0.25 s of steps: chunks
     assert agent["recovered_by_nudge"] < agent["recovered"] / 4, agent
     reference = simulate(topo)
     for a in topo.agents:
