@@ -144,16 +144,13 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
 
 @pytest.mark.slow
 def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_path):
-    """Paper case 1 over 100 s (consensus from t = 92.6 s on); the observer is stopped for
-    20 s (twice the lease) 3 s into the run, then continued: it reconnects, asks for every
-    batch it lacks (the agents wait for its confirmation if they are done before), and the
-    run exits 0."""
-    topo = with_overrides(load(FIRST), t_end=100.0)
+    """Paper case 1; the observer is stopped for 20 s (twice the lease) mid-run, then
+    continued: it reconnects, asks for every batch it lacks, and the run exits 0."""
+    topo = load(FIRST)
     rec = tmp_path / "paused.rrd"
     out = tmp_path / "r.json"
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
-                             "--t-end", "100", "--record", str(rec), "--json", str(out),
-                             "--quiet"],
+                             "--record", str(rec), "--json", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     observer = None
     deadline = time.monotonic() + 30
