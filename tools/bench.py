@@ -172,7 +172,7 @@ def all_running_s(agents) -> float:
     return max(a["run_s"] for a in agents)
 
 
-def recovery(path: Path, t_end: str, kill_at: int) -> dict:
+def recovery(path: Path, t_end: str, kill_at: int, coupling: str = "exact") -> dict:
     """kill -9 of agent 2 at step `kill_at` under --restart on-failure: seconds from the kill
     until the restarted agent is back in lockstep (its catch-up from the neighbours' windows
     is over), and the run's total wall time."""
@@ -181,7 +181,8 @@ def recovery(path: Path, t_end: str, kill_at: int) -> dict:
         t0 = time.perf_counter()
         proc = subprocess.Popen(
             [sys.executable, "-m", "agentd", "launch", str(path), "--t-end", t_end, "--json",
-             str(out), "--restart", "on-failure", "--run-dir", str(Path(tmp) / "run")],
+             str(out), "--restart", "on-failure", "--run-dir", str(Path(tmp) / "run"),
+             "--coupling", coupling],
             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
         killed = None
         for line in proc.stderr:
@@ -194,6 +195,7 @@ def recovery(path: Path, t_end: str, kill_at: int) -> dict:
         data = json.loads(out.read_text())
     agent = data["agents"]["2"]
     return {"recovery_s": agent["caught_up_wall"] - killed, "resumed_from": agent["resumed_from"],
+            "by_nudge": agent["recovered_by_nudge"], "recovered": agent["recovered"],
             "wall_s": time.perf_counter() - t0, "status": data["status"]}
 
 
@@ -415,7 +417,8 @@ def main() -> None:
                 "checkpoints": [{"every": k, "reps": repeat(reps, lambda k=k: launch(
                     PAPER[1], "--t-end", "100", "--checkpoint-every", str(k)))}
                     for k in (0, 100, 500)],
-                "recovery": repeat(reps, lambda: recovery(PAPER[1], "100", 4000)),
+                "recovery": {c: repeat(reps, lambda c=c: recovery(PAPER[1], "100", 4000, c))
+                             for c in ("exact", "hold")},
             }
 
         log("local links: Unix sockets vs loopback TCP (paper case 1)")
@@ -629,13 +632,23 @@ def write_markdown(r: dict, path: Path) -> None:
             st = stats([x["run_s"] for x in c["reps"]])
             over = "" if c["every"] == 0 else f"{100 * (st['median'] / base['median'] - 1):+.1f} %"
             lines.append(f"| {c['every'] or 'none'} | {fmt(st)} | {over} |")
-        rec = stats([x["recovery_s"] for x in rs["recovery"]])
-        lines += ["", "| kill -9 of agent 2 at step 4000, --restart on-failure | seconds |",
-                  "|---|---|",
-                  f"| recovery: kill to back in lockstep (median [min, max]) | {fmt(rec)} |",
-                  "| resumed from step | "
-                  + ", ".join(str(x["resumed_from"]) for x in rs["recovery"]) + " |",
-                  f"| run status | {', '.join(x['status'] for x in rs['recovery'])} |"]
+        runs = rs["recovery"]
+        if isinstance(runs, list):                   # a JSON from before the hold row
+            runs = {"exact": runs}
+
+        def row(label: str, cell) -> str:
+            return f"| {label} | " + " | ".join(cell(runs[c]) for c in runs) + " |"
+        lines += ["", "| kill -9 of agent 2 at step 4000, --restart on-failure | "
+                  + " | ".join(f"{c} coupling" for c in runs) + " |",
+                  "|---" * (len(runs) + 1) + "|",
+                  row("recovery: kill to back in lockstep, s (median [min, max])",
+                      lambda xs: fmt(stats([x["recovery_s"] for x in xs]))),
+                  row("resumed from step", lambda xs: ", ".join(str(x["resumed_from"])
+                                                                 for x in xs)),
+                  row("values recovered from windows / of them by a nudge",
+                      lambda xs: ", ".join(f"{x.get('recovered', '?')} / "
+                                           f"{x.get('by_nudge', '?')}" for x in xs)),
+                  row("run status", lambda xs: ", ".join(x["status"] for x in xs))]
 
     if "secure" in r:
         sec = r["secure"]
