@@ -171,6 +171,26 @@ def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_pat
     assert_equals_reference(data, topo, rec)
 
 
+@pytest.mark.slow
+def test_an_observer_whose_links_are_gone_rejoins_and_completes_the_recording(tmp_path):
+    """Paper case 1 over 30 s. Right after the observer saw every agent, its session is
+    replaced by one linked to nobody (--test-observer-isolate, testing only), as when Zenoh
+    does not form its links again after a pause: every agent looks absent. After
+    REJOIN_AFTER_S it joins the mesh again with a new session, asks for what it missed, and
+    the recording is complete and equals the reference (whether the agents were at their
+    start barrier, running, or done and waiting for it)."""
+    topo = with_overrides(load(FIRST), t_end=30.0)
+    rec = tmp_path / "rejoined.rrd"
+    result, data = launch(FIRST, tmp_path, "--t-end", "30", "--record", rec,
+                          "--test-observer-isolate")
+    assert result.returncode in (0, 1), result.stderr      # 1: consensus not yet at 30 s
+    assert "Traceback" not in result.stderr
+    assert data["observer"]["rejoins"] >= 1, data["observer"]
+    assert data["observer"]["missing_batches"] == {}, data["observer"]
+    assert data["observer"]["requests"] > 0                   # it did have to ask again
+    assert_equals_reference(data, topo, rec)
+
+
 def children_with(parent: int, text: str) -> list[int]:
     return processes(text, parent)
 

@@ -38,7 +38,7 @@ TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
 PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction", "test_publish_pause",
-                      "run_dir")
+                      "test_observer_isolate", "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 
@@ -136,6 +136,10 @@ def _parser() -> argparse.ArgumentParser:
         # Testing only: agents hold every 16th own stage value this long before sending it
         # (late, not lost), as a slow link or a starved CPU would.
         sp.add_argument("--test-publish-pause", type=pause, default=None,
+                        help=argparse.SUPPRESS)
+        # Testing only: right after the observer saw every agent, its session is replaced by
+        # one linked to nobody (as if no link came back) and it has to find its way back.
+        sp.add_argument("--test-observer-isolate", action="store_true",
                         help=argparse.SUPPRESS)
 
     def force(sp: argparse.ArgumentParser) -> None:
@@ -279,7 +283,9 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
     out: list[str] = []
     for key in PASSED_TO_CHILDREN:
         raw = getattr(args, key, None)
-        if raw is not None:
+        if raw is True:                               # a flag
+            out.append(f"--{key.replace('_', '-')}")
+        elif raw is not None and raw is not False:
             out += [f"--{key.replace('_', '-')}", str(raw)]
     return tuple(out)
 
@@ -504,7 +510,8 @@ def cmd_observer(args: argparse.Namespace) -> int:
     topo = _topology(args)
     _output_path(args.out, "--out", args, replace=True)   # the launcher checked it
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
-                                    start_timeout=args.start_timeout, resume=args.resume)
+                                    start_timeout=args.start_timeout, resume=args.resume,
+                                    isolate=args.test_observer_isolate)
     return observer.main(topo, opts, network(args))
 
 

@@ -6,6 +6,10 @@ Agents never wait for it during the run (telemetry uses congestion control DROP)
 arrive in a ring channel polled by the control plane (a burst never blocks Zenoh); a batch
 it missed (dropped, evicted, or sent while the observer was paused) is asked for again from
 the agent's history queryable, once a second, until every batch is in.
+
+A link Zenoh does not form again is not waited out: when an agent not yet recorded has been
+absent for REJOIN_AFTER_S, the observer leaves the mesh and joins it again with a new
+session (a new Zenoh id, which every peer links to afresh), keeping what it has recorded.
 """
 
 from __future__ import annotations
@@ -31,6 +35,8 @@ ASK_AGAIN_S = 1.0             # how often missing batches are asked for
 MERGE_TIMEOUT_S = 120.0
 HISTORY_TIMEOUT_S = 5.0
 GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's lease is ~10 s)
+REJOIN_AFTER_S = 4.0          # an agent absent this long: rejoin (at most this often)
+POLL_S = 0.01
 DRAIN_BUDGET_S = 0.2          # recording per tick, at most (the tick also beats every 0.5 s)
 FLUSH_TIMEOUT_S = 1.0         # a periodic flush waits this long at most (the data stays queued)
 
@@ -43,6 +49,8 @@ class ObserverOptions:
     end_timeout: float = 60.0    # after all agents are done, longest wait for missing data
     start_timeout: float = 60.0
     resume: bool = False         # a restarted observer: keep the segments written so far
+    isolate: bool = False        # testing only: once all agents are seen, lose every link
+                                 # (the session is replaced by one linked to nobody)
 
 
 @dataclass
@@ -66,6 +74,10 @@ class Observer:
         self.asked = 0
         self._replies: list = []              # (deadline, reply channel) of history queries
         self.rec = None                       # the Rerun stream, once open
+        self.session = self.telemetry = self.presence = None
+        self._absent_since: dict[str, float] = {}  # agent -> monotonic time it went away
+        self._last_join = 0.0
+        self.rejoins = 0
 
     def _on_batch(self, payload: bytes) -> None:
         try:
@@ -167,51 +179,110 @@ class Observer:
                 next_ask = now + ASK_AGAIN_S
             await asyncio.sleep(0.01)
 
-    async def _observe(self, presence: Presence) -> None:
+    # -- membership of the mesh (one Zenoh session at a time) ----------------------------
+    def _join(self, net: NetworkOptions | None = None) -> None:
+        """Open a session and declare everything on it: the telemetry subscriber, the
+        presence of the agents, our `alive` token and the `recorded` tokens so far."""
+        run = self.opts.run_id
+        self.session = open_session(net or self.net)
+        self.telemetry = self.session.declare_subscriber(
+            wire.telemetry_wildcard(run), zenoh.handlers.RingChannel(RING_CAPACITY))
+        keys = [wire.alive_key(run, a) for a in self.agents]
+        keys += [wire.done_key(run, a) for a in self.agents]
+        self.presence = Presence(self.session, keys, self._on_change)
+        self.tokens = [self.session.liveliness().declare_token(wire.observer_alive_key(run))]
+        self.tokens += [self.session.liveliness().declare_token(wire.recorded_key(run, a))
+                        for a, r in self.agents.items() if r.confirmed]
+        self._last_join = time.monotonic()
+
+    def _leave(self) -> None:
+        """Undeclare, then close (what has arrived is recorded first)."""
+        if self.session is None:
+            return
+        if self.rec is not None:
+            self._drain()
+        for token in self.tokens:
+            token.undeclare()
+        self.tokens = []
+        self.presence.close()
+        self.telemetry.undeclare()
+        self._replies = []
+        self.session.close()
+        self.session = None
+
+    def _rejoin(self, net: NetworkOptions | None = None) -> None:
+        self._leave()
+        self._join(net)
+
+    def _absent_for(self, agent_id: str) -> float:
+        """Seconds agent_id's `alive` token has been absent (0 while present); counted
+        across our sessions, so a rejoin does not restart the count."""
+        now = time.monotonic()
+        if wire.alive_key(self.opts.run_id, agent_id) in self.presence.present:
+            self._absent_since.pop(agent_id, None)
+            return 0.0
+        return now - self._absent_since.setdefault(agent_id, now)
+
+    def _check_links(self) -> None:
+        """Rejoin when an agent not yet recorded has been absent for REJOIN_AFTER_S (its
+        link did not form again: after a pause of ours longer than the lease, a peer may
+        find a stale link and not retry), at most once every REJOIN_AFTER_S."""
+        if time.monotonic() - self._last_join < REJOIN_AFTER_S:
+            return
+        if any(not r.confirmed and self._absent_for(a) > REJOIN_AFTER_S
+               for a, r in self.agents.items()):
+            self.rejoins += 1
+            self._rejoin()
+
+    async def _until(self, condition, timeout: float, watch_links: bool = True) -> bool:
+        """Poll presence every POLL_S until condition() holds; False on timeout."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout
+        while True:
+            self.presence.poll()
+            if condition():
+                return True
+            if loop.time() >= deadline:
+                return False
+            await asyncio.sleep(POLL_S)
+            if watch_links:
+                self._check_links()
+
+    async def _observe(self) -> None:
         run = self.opts.run_id
         alive = [wire.alive_key(run, a) for a in self.agents]
-        ok = await presence.wait_until(lambda: set(alive) <= presence.seen,
-                                       self.opts.start_timeout)
+        ok = await self._until(lambda: set(alive) <= self.presence.seen,
+                               self.opts.start_timeout, watch_links=False)
         if not ok:
             return
+        if self.opts.isolate:      # testing only: before any agent can be confirmed
+            self._rejoin(NetworkOptions())
         # Until every agent is recorded completely or has gone away for good: absent for
         # longer than a Zenoh lease (a pause of ours, or of the network, looks like a
         # departure of everybody until the links are back).
-        await presence.wait_until(
-            lambda: all(r.confirmed or presence.gone_for(wire.alive_key(run, a)) > GONE_AFTER_S
-                        for a, r in self.agents.items()), float("inf"), poll=lambda: None)
+        await self._until(lambda: all(r.confirmed or self._absent_for(a) > GONE_AFTER_S
+                                      for a, r in self.agents.items()), float("inf"))
         # Keep `recorded` tokens up until the agents have seen them and left.
-        await presence.wait_until(lambda: not set(alive) & presence.present,
-                                  self.opts.end_timeout)
+        await self._until(lambda: not set(alive) & self.presence.present,
+                          self.opts.end_timeout, watch_links=False)
 
     async def run(self) -> int:
-        run = self.opts.run_id
         t0 = time.perf_counter()
         try:
             with contextlib.ExitStack() as stack:
-                self.session = open_session(self.net)
-                stack.callback(self.session.close)
-                self.telemetry = self.session.declare_subscriber(
-                    wire.telemetry_wildcard(run), zenoh.handlers.RingChannel(RING_CAPACITY))
-                stack.callback(self.telemetry.undeclare)
-                keys = [wire.alive_key(run, a) for a in self.agents]
-                keys += [wire.done_key(run, a) for a in self.agents]
-                presence = Presence(self.session, keys, self._on_change)
-                stack.callback(presence.close)
-                stack.callback(lambda: [t.undeclare() for t in self.tokens])
                 # Alive before the recording is open: importing Rerun takes ~0.5 s, which
                 # the agents would otherwise spend waiting at their start barrier. What
                 # they publish meanwhile waits in the ring channel (RING_CAPACITY batches;
                 # anything beyond is asked for again from their history).
-                self.tokens.append(self.session.liveliness().declare_token(
-                    wire.observer_alive_key(run)))
+                self._join()
+                stack.callback(self._leave)
                 self._open_recording()
                 for agent_id in self.agents:        # complete in earlier segments already
                     self._confirm(agent_id)
                 async with asyncio.TaskGroup() as tg:
                     ticker = tg.create_task(self._tick())
                     try:
-                        await self._observe(presence)
+                        await self._observe()
                     finally:
                         ticker.cancel()
                 self._drain(budget_s=math.inf)     # the last of it, however long
@@ -278,7 +349,7 @@ class Observer:
     def _report(self, wall: float) -> None:
         emit("recorded", path=self.opts.path, scalars=self.scalars, wall_s=wall,
              bad_messages=self.bad_messages, missing_batches=self._missing(),
-             requests=self.asked,
+             requests=self.asked, rejoins=self.rejoins,
              agents={a: {"final": r.final_state, "dropped": r.dropped,
                          "batches": len(r.batches)} for a, r in self.agents.items()})
 

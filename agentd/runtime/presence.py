@@ -11,7 +11,6 @@ is its state.
 from __future__ import annotations
 
 import asyncio
-import time
 from collections.abc import Callable, Iterable
 
 import zenoh
@@ -25,7 +24,6 @@ class Presence:
                  on_change: Callable[[str, bool], None] | None = None) -> None:
         self.present: set[str] = set()
         self.seen: set[str] = set()          # keys that were present at some point
-        self._gone_since: dict[str, float] = {}   # key -> monotonic time it went away
         self._on_change = on_change
         self._subscribers = [
             session.liveliness().declare_subscriber(key, zenoh.handlers.RingChannel(RING),
@@ -46,17 +44,10 @@ class Presence:
         if alive:
             self.present.add(key)
             self.seen.add(key)
-            self._gone_since.pop(key, None)
         else:
             self.present.discard(key)
-            self._gone_since[key] = time.monotonic()
         if self._on_change:
             self._on_change(key, alive)
-
-    def gone_for(self, key: str) -> float:
-        """Seconds since `key` went away (0 while present or never seen)."""
-        since = self._gone_since.get(key)
-        return 0.0 if since is None or key in self.present else time.monotonic() - since
 
     async def wait_until(self, condition: Callable[[], bool], timeout: float,
                          poll: Callable[[], object] | None = None) -> bool:
