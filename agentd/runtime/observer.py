@@ -26,7 +26,7 @@ from agentd.core.samples import batch_count, batch_index
 from agentd.core.spec import Topology
 from agentd.formats import wire
 from agentd.runtime.lifecycle import emit, run_process, say
-from agentd.runtime.presence import Presence
+from agentd.runtime.presence import Presence, wait_until
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_OK, EXIT_INCOMPLETE = 0, 6
@@ -36,7 +36,6 @@ MERGE_TIMEOUT_S = 120.0
 HISTORY_TIMEOUT_S = 5.0
 GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's lease is ~10 s)
 REJOIN_AFTER_S = 4.0          # an agent absent this long: rejoin (at most this often)
-POLL_S = 0.01
 DRAIN_BUDGET_S = 0.2          # recording per tick, at most (the tick also beats every 0.5 s)
 FLUSH_TIMEOUT_S = 1.0         # a periodic flush waits this long at most (the data stays queued)
 
@@ -235,18 +234,9 @@ class Observer:
             self._rejoin()
 
     async def _until(self, condition, timeout: float, watch_links: bool = True) -> bool:
-        """Poll presence every POLL_S until condition() holds; False on timeout."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
-        while True:
-            self.presence.poll()
-            if condition():
-                return True
-            if loop.time() >= deadline:
-                return False
-            await asyncio.sleep(POLL_S)
-            if watch_links:
-                self._check_links()
+        """Poll the current presence until condition() holds; False on timeout."""
+        return await wait_until(lambda: self.presence, condition, timeout,
+                                self._check_links if watch_links else None)
 
     async def _observe(self) -> None:
         run = self.opts.run_id

@@ -53,19 +53,26 @@ class Presence:
                          poll: Callable[[], object] | None = None) -> bool:
         """Wait until condition() holds (checked after every poll, every 10 ms); False on
         timeout. `poll`, if given, runs as often (used to serve queries)."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + timeout
-        while True:
-            self.poll()
-            if condition():
-                return True
-            if loop.time() >= deadline:
-                return False
-            await asyncio.sleep(POLL_S)
-            if poll:
-                poll()
+        return await wait_until(lambda: self, condition, timeout, poll)
 
     def close(self) -> None:
         for sub in self._subscribers:
             sub.undeclare()
         self._subscribers.clear()
+
+
+async def wait_until(presence: Callable[[], Presence], condition: Callable[[], bool],
+                     timeout: float, poll: Callable[[], object] | None = None) -> bool:
+    """Presence.wait_until for a presence that may be replaced meanwhile (the observer's,
+    when it rejoins): `presence()` gives the current one."""
+    loop = asyncio.get_running_loop()
+    deadline = loop.time() + timeout
+    while True:
+        presence().poll()
+        if condition():
+            return True
+        if loop.time() >= deadline:
+            return False
+        await asyncio.sleep(POLL_S)
+        if poll:
+            poll()
