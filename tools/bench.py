@@ -100,12 +100,14 @@ def levers(reps: int, rounds: int) -> list[dict]:
 
 
 def mathematics(reps: int) -> dict:
-    """Law + plant + RK4 stage per agent-stage, in isolation (no node, no I/O), for the
-    generated regressor functions and for the closures they replaced."""
+    """Law + plant + RK4 stage per agent-stage, in isolation (no node, no I/O): traced into
+    straight-line code (agentd), the laws as written with generated regressor functions
+    (before the tracing), and with the closures those replaced (the issue's baseline).
+    The three are measured in turn within each repetition, so a noisy phase hits all."""
     from agentd.core import expr
     from agentd.core.closed_loop import build_integrator
 
-    def per_stage(closures: bool) -> float:
+    def per_stage(traced: bool, closures: bool) -> float:
         original = expr._generated
         if closures:
             expr._generated = lambda texts, variables: None
@@ -115,7 +117,8 @@ def mathematics(reps: int) -> dict:
                 topo = load(PAPER[order])
                 for a in topo.agents:
                     nbrs = topo.graph.in_neighbours(a.id)
-                    integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt)
+                    integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt,
+                                             traced)
                     xs, vs = [0.1 * k for k in range(len(nbrs))], [0.0] * len(nbrs)
                     t0 = time.perf_counter()
                     for _ in range(20000):
@@ -126,8 +129,12 @@ def mathematics(reps: int) -> dict:
         finally:
             expr._generated = original
         return 1e6 * total / count
-    return {"generated_us": [per_stage(False) for _ in range(reps)],
-            "closures_us": [per_stage(True) for _ in range(reps)]}
+    out: dict = {"traced_us": [], "generated_us": [], "closures_us": []}
+    for _ in range(reps):
+        out["traced_us"].append(per_stage(True, False))
+        out["generated_us"].append(per_stage(False, False))
+        out["closures_us"].append(per_stage(False, True))
+    return out
 
 
 # --- 2. agentd through the launcher ---------------------------------------------------
@@ -508,8 +515,12 @@ def targets(r: dict) -> list[dict]:
     if best and cpu[LEVERS[0][0]]:
         add("floor CPU per agent-stage: agentd's configuration / the best lever measured "
             "(agentd uses the best: within 5 %)", cpu[LEVERS[0][0]] / best, 1.05, True)
-    add("mathematics per agent-stage (law + plant + RK4 stage) [us]",
-        _median(r["mathematics"]["generated_us"]), 9.0, True)
+    m = r["mathematics"]
+    fast = m.get("traced_us", m["generated_us"])     # JSON of runs before the tracing
+    add("mathematics per agent-stage (law + plant + RK4 stage) [us]", _median(fast), 9.0,
+        True)
+    add("mathematics per agent-stage / the closures' (issue's baseline), same repetition",
+        _median([a / b for a, b in zip(fast, m["closures_us"], strict=True)]), 0.5, True)
     return out
 
 
@@ -694,9 +705,13 @@ def write_markdown(r: dict, path: Path) -> None:
             lines.append(f"| {lever['lever']} | | | {failed} |")
     m = r["mathematics"]
     lines += ["", "## 9. The mathematics per agent-stage (law + plant + RK4 stage, isolated)",
-              "", "| regressors | us per agent-stage (both paper cases) |", "|---|---|",
-              f"| generated functions (agentd) | {fmt(stats(m['generated_us']))} |",
-              f"| closures (before) | {fmt(stats(m['closures_us']))} |"]
+              "", "| code | us per agent-stage (both paper cases) |", "|---|---|"]
+    if "traced_us" in m:
+        lines.append(f"| traced into straight-line code (agentd) | {fmt(stats(m['traced_us']))} |")
+    lines += [f"| the laws as written, generated regressor functions | "
+              f"{fmt(stats(m['generated_us']))} |",
+              f"| the laws as written, closures (the issue's baseline) | "
+              f"{fmt(stats(m['closures_us']))} |"]
     lines += ["", "## Targets (issue #12), this run", "",
               "| target | measured | wanted | met |", "|---|---|---|---|"]
     for t in r["targets"]:

@@ -130,12 +130,13 @@ class Controller:
         return [0.0, *self.spec.theta_hat0, self.spec.zeta0]   # w(0) = 0
 
     def evaluate(self, state: Sequence[float], measured: Sequence[float], xi: float,
-                 xi_v: float) -> tuple[list[float], Signals]:
+                 xi_v: float, cos: Callable = math.cos) -> tuple[list[float], Signals]:
+        """(`cos` is the tracer's when agentd.core.trace records this law.)"""
         spec = self.spec
         w, theta_hat, zeta = state[0], state[1:-1], state[-1]
         phi = spec.phi(measured)
         if spec.order == 1:
             return first_order_law(w, theta_hat, zeta, measured[0], xi, phi, spec.xbar,
-                                   spec.gains)
+                                   spec.gains, cos)
         return second_order_law(w, theta_hat, zeta, measured[0], measured[1], xi, xi_v, phi,
-                                spec.xbar, spec.gains)
+                                spec.xbar, spec.gains, cos)

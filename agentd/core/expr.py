@@ -4,7 +4,9 @@ A topology file never executes code: an expression is parsed with `ast`, every n
 against a whitelist, and the checked tree is turned into Python: closures (the numpy backend)
 or, for the scalar backend, one function whose source agentd writes itself from the checked
 nodes only (numbers as float literals, the variables, and calls of agentd's own safe
-helpers), compiled once with no builtins. Allowed: numbers,
+helpers), compiled once with no builtins; and `phi.record(vals, call)`, the closures'
+evaluation with every helper called through `call`, which agentd.core.trace uses to inline
+a regressor into the traced stage function. Allowed: numbers,
 the variables given (x, and v for second-order agents), the constants pi and e, the operators
 + - * / ** and unary +/-, and the functions in FUNCTIONS. Everything else is refused.
 
@@ -165,8 +167,27 @@ def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str 
     backend gives one generated function (the same operations in the same order as the
     closures, so the same floats); the numpy backend gives the closures."""
     parts = [compile_expression(t, variables, backend) for t in texts]
-    generated = _generated(texts, variables) if backend == "math" else None
-    return generated or (lambda vals: [p(vals) for p in parts])
+    if backend != "math":
+        return lambda vals: [p(vals) for p in parts]
+    phi = _generated(texts, variables) or (lambda vals: [p(vals) for p in parts])
+    phi.record = _recorder(texts, variables)
+    return phi
+
+
+def _recorder(texts: Sequence[str], variables: Sequence[str]) -> Callable[..., list]:
+    """record(vals, call): the closures' evaluation of the vector, with every helper call
+    (the functions, / and **) made through call(helper, *args) instead: agentd.core.trace
+    passes placeholders as vals and its recording call, and so inlines the regressor."""
+    trees = [_parse(t).body for t in texts]
+    slots = {name: k for k, name in enumerate(variables)}
+
+    def record(vals: Sequence, call: Callable) -> list:
+        functions = {name: (arity, lambda *a, fn=fn: call(fn, *a))
+                     for name, (arity, fn) in FUNCTIONS.items()}
+        binary = {op: (lambda a, b, fn=fn: call(fn, a, b)) if op in (ast.Div, ast.Pow)
+                  else fn for op, fn in _BINARY.items()}
+        return [_build(tree, slots, functions, binary)(vals) for tree in trees]
+    return record
 
 
 def _generated(texts: Sequence[str], variables: Sequence[str]

@@ -46,11 +46,13 @@ class Conflict(NamedTuple):
 class AgentNode:
     def __init__(self, spec: AgentSpec, in_neighbours: Sequence[tuple[str, float]],
                  settings: RunSettings, *, max_lead_steps: int = 64,
-                 window_steps: int = 64, snapshot_steps: int | None = None) -> None:
+                 window_steps: int = 64, snapshot_steps: int | None = None,
+                 traced: bool = True) -> None:
         self.id = spec.id
         self.settings = settings
         self.neighbours = tuple(j for j, _ in in_neighbours)
-        self.integrator = build_integrator(spec, [w for _, w in in_neighbours], settings.dt)
+        self.integrator = build_integrator(spec, [w for _, w in in_neighbours], settings.dt,
+                                           traced)
         self.n_params = spec.controller.n_params
         self.log = SampleLog(settings.order, self.n_params)
         self.final = final_tag(settings.n_steps)

@@ -294,7 +294,7 @@ def _check_initial_values(c: _Checker, topo: Topology) -> None:
                 break
         else:
             nbrs = topo.graph.in_neighbours(a.id)
-            integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt)
+            integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt, traced=False)
             d, signals = integ.dynamics.derivative(integ.y, [x0[j] for j, _ in nbrs],
                                                    [v0[j] for j, _ in nbrs])
             if not all(math.isfinite(v) for v in [*d, *signals]):
