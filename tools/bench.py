@@ -167,6 +167,25 @@ def launch(path: Path, *args: str) -> dict:
             "final": {i: a["state"] for i, a in data["agents"].items()}}
 
 
+def paired(pairs: int, n: int, rounds: int, path: Path, *args: str) -> list[dict]:
+    """The floor and agentd back to back, `pairs` times, alternating which goes first
+    (ABBA): each pair's ratio compares two runs a few seconds apart, so a VM whose speed
+    drifts between sections (by 2x here) cannot move the verdict."""
+    out = []
+    for k in range(pairs):
+        first_floor = k % 2 == 0
+        runs = {}
+        for which in (("floor", "agentd") if first_floor else ("agentd", "floor")):
+            runs[which] = (floor(n, rounds) if which == "floor" else launch(path, *args))
+        if "failed" in runs["floor"]:
+            continue
+        out.append({"floor": runs["floor"]["agent_stages_per_s"],
+                    "agentd": runs["agentd"]["agent_stages_per_s"],
+                    "ratio": runs["agentd"]["agent_stages_per_s"]
+                    / runs["floor"]["agent_stages_per_s"]})
+    return out
+
+
 def all_running_s(agents) -> float:
     """The lockstep's run time once every agent runs: from the last agent past its start
     barrier to the last one done (launcher clock). An agent's own run_s also counts its
@@ -372,6 +391,10 @@ def main() -> None:
                          "reps": repeat(reps, lambda p=path, e=extra: launch(p, *e))})
         results["lockstep"] = runs
 
+        log("floor and agentd in pairs (N = 4, paper case 1, exact)")
+        results["paired"] = {"agents": 4, "pairs": paired(
+            max(reps, 2) * 2, 4, rounds_for[4], PAPER[1], "--t-end", str(steps_for[4] * 0.01))}
+
         log("floor on agentd's graphs")
         graphs = {(shape, n): path for shape, n, order, coupling, path in configs
                   if order == 1 and coupling == "exact"}
@@ -495,7 +518,12 @@ def targets(r: dict) -> list[dict]:
                         if run["agents"] == n and run["shape"] == shape
                         and run["order"] == 1 and run["coupling"] == "exact"
                         for x in run["reps"]])
-    add("exact lockstep / floor, N = 4 (paper case 1)", ratio(4, "paper"), 0.70, False)
+    pairs = r.get("paired", {}).get("pairs")
+    if pairs:
+        add("exact lockstep / floor, N = 4 (paper case 1), median of back-to-back pairs",
+            _median([x["ratio"] for x in pairs]), 0.70, False)
+    else:                                  # JSON of runs before the pairs
+        add("exact lockstep / floor, N = 4 (paper case 1)", ratio(4, "paper"), 0.70, False)
     if 64 in floor_rate:
         add("exact lockstep / floor, N = 64 (ring with chords)", ratio(64, "ring+chords"),
             0.50, False)
@@ -598,6 +626,16 @@ def write_markdown(r: dict, path: Path) -> None:
             + (f"{fmt(stats([x['agent_stages_per_s'] / on_graph for x in reps]), 2)} |"
                if on_graph else " |"))
 
+    pairs = r.get("paired", {}).get("pairs")
+    if pairs:
+        lines += ["", "### The N = 4 ratio in back-to-back pairs (paper case 1, exact)", "",
+                  "The floor and agentd run one after the other, alternating which goes "
+                  "first; the target uses the median of these ratios.", "",
+                  "| pair | floor agent-stages/s | agentd agent-stages/s | ratio |",
+                  "|---|---|---|---|"]
+        for k, x in enumerate(pairs, 1):
+            lines.append(f"| {k} | {x['floor']:.3g} | {x['agentd']:.3g} | "
+                         f"{x['ratio']:.3f} |")
     lines += ["", "### Start-up: launch to the last agent past its start barrier", "",
               "| N | seconds |", "|---|---|"]
     for n in sorted({run["agents"] for run in r["lockstep"]}):

@@ -60,7 +60,7 @@ class AgentDynamics:
         y = placeholders(tape, "y", state_size)
         nbr_x = placeholders(tape, "nx", len(self.weights))
         nbr_v = placeholders(tape, "nv", len(self.weights))
-        c_spec, p_params = self.controller.spec, self.plant._p
+        c_spec, p_params = self.controller.spec, self.plant.params
 
         def recording(phi: Callable, size: int) -> Callable:
             record = getattr(phi, "record", None)     # a regressor of agentd.core.expr

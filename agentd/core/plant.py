@@ -39,6 +39,11 @@ class SimulatedPlant:
         self._p = params
         self.state_size = params.order
 
+    @property
+    def params(self) -> PlantParams:
+        """The hidden parameters: for the closed-loop simulation (and its tracer) only."""
+        return self._p
+
     def measure(self, state: Sequence[float]) -> Sequence[float]:
         """(x,) or (x, v): a perfect position/velocity sensor."""
         return state
