@@ -30,6 +30,7 @@ import time
 from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
+from agentd.core.samples import batch_count
 from agentd.core.spec import Topology
 from agentd.core.summary import format_table, summarize
 from agentd.formats import results as results_doc
@@ -243,6 +244,11 @@ class Launcher:
             line = (f"step {n}/{steps} ({100 * n / steps:4.1f} %)  "
                     f"t = {n * self.topo.settings.dt:.2f} s  "
                     f"wall {time.perf_counter() - self.t0:.1f} s")
+            observer = next((c for c in self.children if c.name == "observer"), None)
+            if observer is not None:      # how far the recording is (its batches so far)
+                total = len(self.topo.agents) * batch_count(steps,
+                                                            self.topo.settings.telemetry_batch)
+                line += f"  recorded {observer.step}/{total} batches"
             print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr,
                   flush=True)
 
