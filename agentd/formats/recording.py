@@ -129,23 +129,42 @@ def batch_series(topo: Topology, batch: TelemetryBatch) -> list[tuple[str, np.nd
     return out
 
 
+def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[TelemetryBatch],
+                present: dict[str, set[int]] | None = None) -> int:
+    """Write telemetry batches as columns, one `send_columns` per entity for all the
+    batches given (a call costs ~0.4 ms whatever its length: 100-row calls wrote 0.24 M
+    scalars/s on the 2-core VM, 2000-row calls 3.3 M), leaving out the (entity, step) rows
+    in `present` (already in an earlier segment); returns the number of scalars written."""
+    written = 0
+    by_agent: dict[str, list[TelemetryBatch]] = {}
+    for b in batches:
+        by_agent.setdefault(b.agent, []).append(b)
+    for group in by_agent.values():
+        group.sort(key=lambda b: b.first)
+        times = np.concatenate([np.frombuffer(b.columns["t"], dtype=np.float64)
+                                for b in group])
+        steps = np.concatenate([np.arange(b.first, b.first + b.count) for b in group])
+        series: dict[str, list[np.ndarray]] = {}
+        for b in group:
+            for path, values in batch_series(topo, b):
+                series.setdefault(path, []).append(values)
+        for path, parts in series.items():
+            values = np.concatenate(parts)
+            have = present.get(path) if present else None
+            keep = slice(None) if not have else np.array([s not in have for s in steps])
+            if have and not keep.any():
+                continue
+            rec.send_columns(path, indexes=[rr.TimeColumn("sim_time", duration=times[keep]),
+                                            rr.TimeColumn("step", sequence=steps[keep])],
+                             columns=rr.Scalars.columns(scalars=values[keep]))
+            written += len(steps[keep])
+    return written
+
+
 def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch,
               present: dict[str, set[int]] | None = None) -> int:
-    """Write one telemetry batch as columns, leaving out the (entity, step) rows in
-    `present` (already in an earlier segment); returns the number of scalars written."""
-    times = np.frombuffer(batch.columns["t"], dtype=np.float64)
-    steps = np.arange(batch.first, batch.first + batch.count)
-    written = 0
-    for path, values in batch_series(topo, batch):
-        have = present.get(path) if present else None
-        keep = slice(None) if not have else np.array([s not in have for s in steps])
-        if have and not keep.any():
-            continue
-        rec.send_columns(path, indexes=[rr.TimeColumn("sim_time", duration=times[keep]),
-                                        rr.TimeColumn("step", sequence=steps[keep])],
-                         columns=rr.Scalars.columns(scalars=values[keep]))
-        written += len(steps[keep])
-    return written
+    """One telemetry batch (log_batches)."""
+    return log_batches(rec, topo, [batch], present)
 
 
 def record_trajectory(path: str, traj) -> int:

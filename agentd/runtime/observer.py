@@ -22,7 +22,7 @@ from dataclasses import dataclass, field
 
 import zenoh
 
-from agentd.core.samples import batch_count, batch_index
+from agentd.core.samples import TelemetryBatch, batch_count, batch_index
 from agentd.core.spec import Topology
 from agentd.formats import wire
 from agentd.runtime.lifecycle import emit, run_process, say
@@ -72,33 +72,44 @@ class Observer:
         self.tokens: list = []
         self.asked = 0
         self._replies: list = []              # (deadline, reply channel) of history queries
+        self._backlog = False                 # the last drain left batches in the ring
         self.rec = None                       # the Rerun stream, once open
         self.session = self.telemetry = self.presence = None
         self._absent_since: dict[str, float] = {}  # agent -> monotonic time it went away
         self._last_join = 0.0
         self.rejoins = 0
 
-    def _on_batch(self, payload: bytes) -> None:
+    def _accept(self, payload: bytes) -> TelemetryBatch | None:
+        """A telemetry batch to record, or None (bad, or a duplicate: a replay raced the
+        original); counts it as received."""
         try:
             batch = wire.decode_telemetry(payload)
         except wire.WireError:
             self.bad_messages += 1
-            return
+            return None
         rec = self.agents.get(batch.agent)
         k = batch_index(batch.first, self.topo.settings.telemetry_batch)
         if rec is None or k is None or k >= self.expected:
             self.bad_messages += 1
-            return
+            return None
         if k in rec.batches:
-            return                                  # duplicate (a replay raced the original)
+            return None
         rec.batches.add(k)
         rec.dropped = max(rec.dropped, batch.dropped)
         if batch.final:
             c = batch.columns
             rec.final_state = {"x": c["x"][-1], "v": c["v"][-1], "zeta": c["zeta"][-1],
                                "theta_hat": list(batch.theta_hat[-batch.n_params:])}
-        self.scalars += self._layout.log_batch(self.rec, self.topo, batch, self.present)
-        self._confirm(batch.agent)
+        return batch
+
+    def _record(self, batches: list[TelemetryBatch]) -> None:
+        """Write the batches of one drain together (one call per entity), then confirm
+        the agents whose every batch is now in the recording."""
+        if batches:
+            self.scalars += self._layout.log_batches(self.rec, self.topo, batches,
+                                                     self.present)
+            for agent_id in {b.agent for b in batches}:
+                self._confirm(agent_id)
 
     def _confirm(self, agent_id: str) -> None:
         rec = self.agents[agent_id]
@@ -120,6 +131,12 @@ class Observer:
         return [k for k in range(top) if k not in rec.batches]
 
     def _ask_again(self) -> None:
+        """Ask the agents' history for the batches we lack, once what has arrived is
+        recorded: while the ring still holds a backlog (a starved CPU, a restart), the
+        'missing' batches of an agent that is done are mostly in it, and asking would
+        have the agents send them twice."""
+        if self._backlog:
+            return
         for agent_id, rec in self.agents.items():
             missing = self._missing_batches(rec)
             if not missing:
@@ -133,7 +150,7 @@ class Observer:
                 zenoh.handlers.FifoChannel(4 * wire.MAX_PER_QUERY),
                 consolidation=zenoh.ConsolidationMode.NONE, timeout=HISTORY_TIMEOUT_S)))
 
-    def _take_replies(self, budget_end: float) -> None:
+    def _take_replies(self, budget_end: float, into: list[TelemetryBatch]) -> None:
         """Replies to our history queries, polled (no Python code on Zenoh's threads), until
         `budget_end` (monotonic); the rest wait for the next tick."""
         now, keep = time.monotonic(), []
@@ -141,8 +158,9 @@ class Observer:
             try:
                 while (time.monotonic() < budget_end
                        and (reply := replies.try_recv()) is not None):
-                    if reply.ok is not None:
-                        self._on_batch(reply.ok.payload.to_bytes())
+                    if reply.ok is not None and (
+                            batch := self._accept(reply.ok.payload.to_bytes())) is not None:
+                        into.append(batch)
             except zenoh.ZError:             # the query is over and its channel gone
                 continue
             if now < until:
@@ -155,9 +173,16 @@ class Observer:
         for the next tick instead of keeping the tick, and the launcher's sign of life,
         from coming round."""
         until = time.monotonic() + budget_s
-        while time.monotonic() < until and (sample := self.telemetry.try_recv()) is not None:
-            self._on_batch(sample.payload.to_bytes())
-        self._take_replies(until)
+        batches: list[TelemetryBatch] = []
+        self._backlog = True
+        while time.monotonic() < until:
+            if (sample := self.telemetry.try_recv()) is None:
+                self._backlog = False
+                break
+            if (batch := self._accept(sample.payload.to_bytes())) is not None:
+                batches.append(batch)
+        self._take_replies(until, batches)
+        self._record(batches)
 
     async def _tick(self) -> None:
         """Record what arrived, flush, ask again for what is missing."""
@@ -260,13 +285,14 @@ class Observer:
         t0 = time.perf_counter()
         try:
             with contextlib.ExitStack() as stack:
-                # Alive before the recording is open: importing Rerun takes ~0.5 s, which
-                # the agents would otherwise spend waiting at their start barrier. What
-                # they publish meanwhile waits in the ring channel (RING_CAPACITY batches;
-                # anything beyond is asked for again from their history).
+                # The recording is open (Rerun imported) before we are alive, so the
+                # agents wait for it at their start barrier, while the CPUs are idle
+                # (about 0.5 s). Alive first, the import ran beside the lockstep and, under
+                # split placement on 2 cores, took 9.5 s of a 10 s run: nothing was
+                # recorded live (README, "Process placement").
+                self._open_recording()
                 self._join()
                 stack.callback(self._leave)
-                self._open_recording()
                 for agent_id in self.agents:        # complete in earlier segments already
                     self._confirm(agent_id)
                 async with asyncio.TaskGroup() as tg:
