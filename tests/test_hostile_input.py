@@ -144,6 +144,7 @@ def test_output_paths_are_checked_before_anything_starts(tmp_path):
         (["--record", "/dev/full"], "not a regular file"),
         (["--record", str(tmp_path)], "not a regular file"),
         (["--json", str(tmp_path / "no" / "such" / "dir.json")], "does not exist"),
+        (["--record", "/proc/agentd.rrd"], "cannot create files in /proc"),  # even as root
     ]
     for args, needle in cases:
         result = agentd("launch", topo, "--t-end", "0.1", *args, timeout=60)

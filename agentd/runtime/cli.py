@@ -12,6 +12,7 @@ import math
 import os
 import stat
 import sys
+import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -305,6 +306,12 @@ def _output_path(path: str | None, flag: str, args: argparse.Namespace,
         raise InputError(f"{path}: {flag}: directory {parent} does not exist")
     if not os.access(parent, os.W_OK | os.X_OK):
         raise InputError(f"{path}: {flag}: directory {parent} is not writable")
+    try:                     # root passes os.access everywhere, /proc and read-only mounts
+        with tempfile.TemporaryFile(dir=parent):
+            pass
+    except OSError as exc:
+        raise InputError(f"{path}: {flag}: cannot create files in {parent} "
+                         f"({exc.strerror})") from None
     if not os.path.lexists(target):
         return
     info = os.stat(target) if target.exists() else None
