@@ -170,14 +170,16 @@ def launch(path: Path, *args: str) -> dict:
 def paired(pairs: int, n: int, rounds: int, path: Path, *args: str) -> list[dict]:
     """The floor and agentd back to back, `pairs` times, alternating which goes first
     (ABBA): each pair's ratio compares two runs a few seconds apart, so a VM whose speed
-    drifts between sections (by 2x here) cannot move the verdict."""
-    out = []
+    drifts between sections (by 2x here) cannot move the verdict. A pair whose floor run
+    failed is kept as {"failed": reason} (counted in the table, not in the ratio)."""
+    out: list[dict] = []
     for k in range(pairs):
         first_floor = k % 2 == 0
         runs = {}
         for which in (("floor", "agentd") if first_floor else ("agentd", "floor")):
             runs[which] = (floor(n, rounds) if which == "floor" else launch(path, *args))
         if "failed" in runs["floor"]:
+            out.append({"failed": runs["floor"]["failed"]})
             continue
         out.append({"floor": runs["floor"]["agent_stages_per_s"],
                     "agentd": runs["agentd"]["agent_stages_per_s"],
@@ -521,7 +523,7 @@ def targets(r: dict) -> list[dict]:
     pairs = r.get("paired", {}).get("pairs")
     if pairs:
         add("exact lockstep / floor, N = 4 (paper case 1), median of back-to-back pairs",
-            _median([x["ratio"] for x in pairs]), 0.70, False)
+            _median([x["ratio"] for x in pairs if "ratio" in x]), 0.70, False)
     else:                                  # JSON of runs before the pairs
         add("exact lockstep / floor, N = 4 (paper case 1)", ratio(4, "paper"), 0.70, False)
     if 64 in floor_rate:
@@ -634,6 +636,9 @@ def write_markdown(r: dict, path: Path) -> None:
                   "| pair | floor agent-stages/s | agentd agent-stages/s | ratio |",
                   "|---|---|---|---|"]
         for k, x in enumerate(pairs, 1):
+            if "ratio" not in x:
+                lines.append(f"| {k} | failed: {' '.join(x['failed'])} | | |")
+                continue
             lines.append(f"| {k} | {x['floor']:.3g} | {x['agentd']:.3g} | "
                          f"{x['ratio']:.3f} |")
     lines += ["", "### Start-up: launch to the last agent past its start barrier", "",
