@@ -177,16 +177,17 @@ def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str 
 def _recorder(texts: Sequence[str], variables: Sequence[str]) -> Callable[..., list]:
     """record(vals, call): the closures' evaluation of the vector, with every helper call
     (the functions, / and **) made through call(helper, *args) instead: agentd.core.trace
-    passes placeholders as vals and its recording call, and so inlines the regressor."""
-    trees = [_parse(t).body for t in texts]
-    slots = {name: k for k, name in enumerate(variables)}
+    passes placeholders as vals and its recording call, and so inlines the regressor. The
+    texts are parsed again only then (once per traced agent), not whenever a topology is
+    loaded."""
+    texts, slots = tuple(texts), {name: k for k, name in enumerate(variables)}
 
     def record(vals: Sequence, call: Callable) -> list:
         functions = {name: (arity, lambda *a, fn=fn: call(fn, *a))
                      for name, (arity, fn) in FUNCTIONS.items()}
         binary = {op: (lambda a, b, fn=fn: call(fn, a, b)) if op in (ast.Div, ast.Pow)
                   else fn for op, fn in _BINARY.items()}
-        return [_build(tree, slots, functions, binary)(vals) for tree in trees]
+        return [_build(_parse(t).body, slots, functions, binary)(vals) for t in texts]
     return record
 
 

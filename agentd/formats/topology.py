@@ -17,7 +17,7 @@ from typing import Any
 
 from agentd.core.closed_loop import build_integrator
 from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
-from agentd.core.expr import ExpressionError, compile_vector
+from agentd.core.expr import ExpressionError, compile_expression, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
 from agentd.core.plant import PlantParams
 from agentd.core.spec import (
@@ -471,7 +471,7 @@ def _regressor(c: _Checker, plant: dict, where: str, order: int):
     variables = ("x",) if order == 1 else ("x", "v")
     for k, text in enumerate(texts):
         try:
-            compile_vector([text], variables)
+            compile_expression(text, variables)   # checked one by one: the term named
         except ExpressionError as exc:
             c.fail(where, f"plant.phi[{k}]", f"{exc} in {text!r}")
             return None, None
