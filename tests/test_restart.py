@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import json
 import os
-import random
 import signal
 import subprocess
 import sys
@@ -66,18 +65,26 @@ def pids_of(run_id: str, role: str) -> list[int]:
             and "\0launch\0" not in Path(f"/proc/{p}/cmdline").read_text()]
 
 
-def faulty_run(path: Path, tmp_path: Path, *args: str, seed: int, t_end: float
+PACED_S = 12.0     # a faulty run's schedule (wall-clock seconds) at the least
+
+
+def faulty_run(path: Path, tmp_path: Path, *args: str, t_end: float
                ) -> tuple[int, str, dict]:
-    """Launch with --restart on-failure; at random steps kill -9 three agents and the
-    observer, and SIGSTOP an agent (the launcher kills and restarts it after 5 s of silence,
-    before the 10 s Zenoh lease would have dropped it)."""
-    rng = random.Random(seed)
-    run_id = f"restart-{os.getpid()}-{seed}"
+    """Launch with --restart on-failure; at 1/12, 2/12, 3/12 and 4/12 of the steps kill -9
+    three agents and the observer, at 5/12 SIGSTOP an agent (the launcher kills and restarts it
+    after 5 s of silence, before the 10 s Zenoh lease would have dropped it).
+
+    The run is paced to last PACED_S or more on any machine: the launcher's progress line
+    is up to 1.5 s old, so unpaced on a fast machine the last fault came after the run had
+    ended (seen in CI: the progress line said 95 % when the stopped agent had already
+    finished). Paced, the last fault comes with 7 s of schedule left."""
+    run_id = f"restart-{os.getpid()}-{len(args)}"
     topo = with_overrides(load(path), t_end=t_end)
     n = topo.settings.n_steps
-    plan = sorted(rng.sample(range(n // 10, 8 * n // 10, 97), 5))
+    plan = [n * k // 12 for k in range(1, 6)]
     victims = [("agent", "1"), ("agent", "3"), ("observer", ""), ("agent", "2"),
                ("stop", "4")]
+    args = (*args, "--pace", repr(t_end / PACED_S))
     out = tmp_path / "r.json"
     proc = subprocess.Popen(
         [sys.executable, "-m", "agentd", "launch", str(path), "--restart", "on-failure",
@@ -127,7 +134,7 @@ def assert_bit_identical(topo, data: dict, rec: Path) -> None:
 def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, t_end, tmp_path):
     """Case 1 over 100 s (consensus within 1e-3 from t = 92.6 s on), case 2 over 150 s:
     long enough for five faults and short enough for the suite's budget."""
-    code, log, data = faulty_run(path, tmp_path, *args, seed=len(args), t_end=t_end)
+    code, log, data = faulty_run(path, tmp_path, *args, t_end=t_end)
     # hold moves the consensus point by 1.8e-3, beyond the 1e-3 tolerance (README, hold)
     reached = not args
     assert code == (0 if reached else 1), log

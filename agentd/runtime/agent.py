@@ -34,6 +34,7 @@ from agentd.core.schedule import STAGES, exchanges_among
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
+from agentd.runtime.pacing import Pacer
 from agentd.runtime.patience import Patience
 from agentd.runtime.placement import express_stages, pin_lockstep_thread
 from agentd.runtime.presence import Presence
@@ -78,6 +79,7 @@ class AgentOptions:
     progress_interval: float = 0.5
     drop_fraction: float = 0.0   # testing only: discard this share of received stage values
     publish_pause: float = 0.0   # testing only: hold every 16th own stage value this long
+    pace: float = 0.0            # at most this many simulated s per wall s (0: unpaced)
     run_dir: str | None = None   # checkpoints go to <run_dir>/agent-<id>/; None: none
     resume: bool = False         # start from the newest valid checkpoint there
     tolerate_departures: bool = False   # restart policy on: a neighbour may leave and return
@@ -107,6 +109,7 @@ class Agent:
         self._next_beat = 0.0
         self.caught_up_wall: float | None = None   # when a resumed agent was back in step
         self.lockstep_cpu = 0.0          # CPU time of the lockstep thread (s)
+        self.pacer = Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack) -> None:
@@ -232,7 +235,15 @@ class Agent:
         every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
         gap_fetched, final = -1, node.final
         n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
+        pacer = self.pacer
+        paced_tag = -1
         while node.tag <= final:
+            if pacer is not None and node.tag % STAGES == 0 and node.tag != paced_tag:
+                paced_tag = node.tag
+                if self._catching_up:        # resumed: catch up at full speed, then pace
+                    pacer.restart()
+                else:
+                    pacer.wait_for(node.step, lambda: self._failure is not None)
             value = outgoing()
             if value is not None:
                 put(encode(me, value.step, value.stage, value.x, value.v))
@@ -447,6 +458,7 @@ class Agent:
              recovered_needlessly=self.recovered_needlessly,
              discarded=self._discard.count,
              resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
+             pace_reanchored=self.pacer.reanchored if self.pacer else None,
              run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
              cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)

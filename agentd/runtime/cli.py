@@ -38,10 +38,11 @@ OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
 TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "test_drop_fraction", "test_publish_pause",
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "pace", "test_drop_fraction", "test_publish_pause",
                       "test_observer_isolate", "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
+MAX_PACED_STEP_S = 10.0       # --pace: one step's wall time, well inside the stall timeout
 
 
 def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
@@ -143,6 +144,13 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--test-observer-isolate", action="store_true",
                         help=argparse.SUPPRESS)
 
+    def pacing(sp: argparse.ArgumentParser) -> None:
+        sp.add_argument("--pace", type=_number_in(0.0, 1e9, low_open=True, high_open=False),
+                        default=None, metavar="X",
+                        help="at most X simulated seconds per wall-clock second (1: real "
+                             "time, for a plant in the loop or a live view); default: as "
+                             "fast as possible")
+
     def force(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--force", action="store_true",
                         help="replace existing output files (--record, --json)")
@@ -164,6 +172,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--start-timeout", type=seconds, default=30.0,
                     help="seconds to wait for every process to be present (default 30)")
     force(sp)
+    pacing(sp)
     testing(sp)
     run_dir(sp)
     sp.add_argument("--resume", action="store_true",
@@ -246,12 +255,14 @@ def _parser() -> argparse.ArgumentParser:
     child(sp)
     sp.add_argument("--id", required=True)
     sp.add_argument("--record", action="store_true", help="an observer takes part")
+    pacing(sp)
     testing(sp)
 
     sp = sub.add_parser("observer", help="(internal) the recording process")
     common(sp)
     child(sp)
     sp.add_argument("--out", required=True, metavar="RRD")
+    pacing(sp)                       # passed to every child; the observer is not paced
     testing(sp)
     return p
 
@@ -278,6 +289,14 @@ def _topology(args: argparse.Namespace) -> Topology:
             raise TopologyError([f"{args.topology}: command line: --{key.replace('_', '-')}: "
                                  f"not a number: {raw!r}"]) from None
     return with_overrides(topo, limits, **changes)
+
+
+def _check_pace(args: argparse.Namespace, topo: Topology) -> None:
+    if args.pace is not None and topo.settings.dt / args.pace > MAX_PACED_STEP_S:
+        raise InputError(f"{args.topology}: --pace: one step (dt = {topo.settings.dt:g} s) "
+                         f"would take {topo.settings.dt / args.pace:g} s of wall time, more "
+                         f"than {MAX_PACED_STEP_S:g} s (the neighbours' stall timeout is "
+                         "30 s)")
 
 
 def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
@@ -381,6 +400,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
+    _check_pace(args, topo)
     host_part(args, topo)
     net = network(args, launch=True)
     _output_path(args.record, "--record", args)
@@ -502,8 +522,9 @@ def cmd_agent(args: argparse.Namespace) -> int:
     topo = _topology(args)
     if args.id not in topo.graph.ids:
         raise InputError(f"{args.topology}: --id: no agent {args.id!r} in the file")
+    _check_pace(args, topo)
     opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
-                              start_timeout=args.start_timeout,
+                              start_timeout=args.start_timeout, pace=args.pace or 0.0,
                               drop_fraction=args.test_drop_fraction or 0.0,
                               publish_pause=args.test_publish_pause or 0.0,
                               run_dir=args.run_dir, resume=args.resume,
