@@ -74,4 +74,9 @@ def test_a_pace_that_would_stall_the_neighbours_is_refused_before_anything_start
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"error: {FIRST}: --pace: one step (dt = 0.01 s) would take 20 s of wall time, more "
-        "than 10 s (the neighbours' stall timeout is 30 s)"]
+        "than 10 s (a third of the stall timeout, 30 s)"]
+    shorter = agentd("launch", FIRST, "--pace", "0.002", "--stall-timeout", "6")
+    assert shorter.returncode == 2
+    assert shorter.stderr.strip().splitlines() == [
+        f"error: {FIRST}: --pace: one step (dt = 0.01 s) would take 5 s of wall time, more "
+        "than 2 s (a third of the stall timeout, 6 s)"]

@@ -184,6 +184,37 @@ def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_couplin
 
 
 @pytest.mark.process
+def test_a_neighbour_that_stops_sending_fails_the_run_after_the_stall_timeout(tmp_path):
+    """Without --restart, agent 3 stopped (SIGSTOP) mid-run: the first agent that waits for
+    a value (from 3, or from 2, which waits for 3) gives up after --stall-timeout (2 s here,
+    before the launcher's 5 s hang check), naming the sender, step and stage, and exits 4;
+    the launcher fails the run (exit 3) and leaves no child."""
+    run_id = f"stall-{os.getpid()}"
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agentd", "launch", str(FIRST), "--run-id", run_id,
+         "--stall-timeout", "2", "--json", str(tmp_path / "r.json")],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    for line in proc.stderr:
+        if line.startswith("step ") and not line.startswith("step 0/"):
+            break
+    victim = pids_of(run_id, "--id\x003\x00")[0]
+    os.kill(victim, signal.SIGSTOP)
+    stopped, log = time.monotonic(), []
+    for line in proc.stderr:
+        log.append(line)
+        if "no stage value from" in line:
+            break
+    waited = time.monotonic() - stopped
+    os.kill(victim, signal.SIGCONT)
+    _, rest = proc.communicate(timeout=60)
+    err = "".join(log) + rest
+    assert proc.returncode == 3, err
+    assert waited >= 2.0 and "within 2 s" in err and "exited with code 4" in err, err
+    assert "Traceback" not in err and not processes(run_id)
+    assert json.loads((tmp_path / "r.json").read_text())["status"] == "failed"
+
+
+@pytest.mark.process
 def test_max_restarts_ends_the_run_with_a_clear_message(tmp_path):
     """With max_restarts = 0 the first kill ends the run, naming the process."""
     run_id = f"maxr-{os.getpid()}"

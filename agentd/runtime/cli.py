@@ -38,11 +38,11 @@ OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
 TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "pace", "test_drop_fraction", "test_publish_pause",
-                      "test_observer_isolate", "run_dir")
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "pace", "stall_timeout", "test_drop_fraction",
+                      "test_publish_pause", "test_observer_isolate", "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
-MAX_PACED_STEP_S = 10.0       # --pace: one step's wall time, well inside the stall timeout
+DEFAULT_STALL_S = 30.0
 
 
 def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
@@ -150,6 +150,10 @@ def _parser() -> argparse.ArgumentParser:
                         help="at most X simulated seconds per wall-clock second (1: real "
                              "time, for a plant in the loop or a live view); default: as "
                              "fast as possible")
+        sp.add_argument("--stall-timeout", type=seconds, default=None, metavar="S",
+                        help="an agent waiting this long for one stage value fails the run "
+                             f"(default {DEFAULT_STALL_S:g}; longer to give a neighbour's "
+                             "host time to be resumed by hand)")
 
     def force(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--force", action="store_true",
@@ -291,12 +295,18 @@ def _topology(args: argparse.Namespace) -> Topology:
     return with_overrides(topo, limits, **changes)
 
 
+def _stall_timeout(args: argparse.Namespace) -> float:
+    return args.stall_timeout or DEFAULT_STALL_S
+
+
 def _check_pace(args: argparse.Namespace, topo: Topology) -> None:
-    if args.pace is not None and topo.settings.dt / args.pace > MAX_PACED_STEP_S:
+    """One paced step must take well under the neighbours' stall timeout (a third)."""
+    most = _stall_timeout(args) / 3
+    if args.pace is not None and topo.settings.dt / args.pace > most:
         raise InputError(f"{args.topology}: --pace: one step (dt = {topo.settings.dt:g} s) "
                          f"would take {topo.settings.dt / args.pace:g} s of wall time, more "
-                         f"than {MAX_PACED_STEP_S:g} s (the neighbours' stall timeout is "
-                         "30 s)")
+                         f"than {most:g} s (a third of the stall timeout, "
+                         f"{_stall_timeout(args):g} s)")
 
 
 def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
@@ -525,6 +535,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
     _check_pace(args, topo)
     opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
                               start_timeout=args.start_timeout, pace=args.pace or 0.0,
+                              stall_timeout=_stall_timeout(args),
                               drop_fraction=args.test_drop_fraction or 0.0,
                               publish_pause=args.test_publish_pause or 0.0,
                               run_dir=args.run_dir, resume=args.resume,
