@@ -173,12 +173,14 @@ def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_pat
 
 @pytest.mark.slow
 def test_an_observer_whose_links_are_gone_rejoins_and_completes_the_recording(tmp_path):
-    """Paper case 1 over 30 s. Right after the observer saw every agent, its session is
-    replaced by one linked to nobody (--test-observer-isolate, testing only), as when Zenoh
-    does not form its links again after a pause: every agent looks absent. After
-    REJOIN_AFTER_S it joins the mesh again with a new session, asks for what it missed, and
-    the recording is complete and equals the reference (whether the agents were at their
-    start barrier, running, or done and waiting for it)."""
+    """Paper case 1 over 30 s. Once a telemetry batch of every agent is in (they run), the
+    observer's session is replaced by one linked to nobody (--test-observer-isolate,
+    testing only), as when Zenoh does not form its links again after a pause: every agent
+    looks absent. After REJOIN_AFTER_S it joins the mesh again with a new session, asks for
+    what it missed (the agents ran on, and finished and waited for it), and the recording
+    is complete and equals the reference. (Isolated at once, as before 2026-12-18, the
+    observer sometimes left before the agents had passed their barrier: they waited for
+    it, nothing was missed, and `requests > 0` failed in CI.)"""
     topo = with_overrides(load(FIRST), t_end=30.0)
     rec = tmp_path / "rejoined.rrd"
     result, data = launch(FIRST, tmp_path, "--t-end", "30", "--record", rec,

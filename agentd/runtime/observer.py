@@ -270,7 +270,11 @@ class Observer:
                                self.opts.start_timeout, watch_links=False)
         if not ok:
             return
-        if self.opts.isolate:      # testing only: before any agent can be confirmed
+        if self.opts.isolate:      # testing only: once every agent runs (a batch of each
+            # is in), long before any can be confirmed; isolated at the start barrier
+            # instead, the agents would wait for us and we would miss nothing.
+            await self._until(lambda: all(r.batches for r in self.agents.values()),
+                              self.opts.start_timeout, watch_links=False)
             self._rejoin(NetworkOptions())
         # Until every agent is recorded completely or has gone away for good: absent for
         # longer than a Zenoh lease (a pause of ours, or of the network, looks like a
