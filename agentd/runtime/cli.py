@@ -144,7 +144,7 @@ def _parser() -> argparse.ArgumentParser:
         sp.add_argument("--test-observer-isolate", action="store_true",
                         help=argparse.SUPPRESS)
 
-    def pacing(sp: argparse.ArgumentParser) -> None:
+    def lockstep_timing(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--pace", type=_number_in(0.0, 1e9, low_open=True, high_open=False),
                         default=None, metavar="X",
                         help="at most X simulated seconds per wall-clock second (1: real "
@@ -176,7 +176,7 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--start-timeout", type=seconds, default=30.0,
                     help="seconds to wait for every process to be present (default 30)")
     force(sp)
-    pacing(sp)
+    lockstep_timing(sp)
     testing(sp)
     run_dir(sp)
     sp.add_argument("--resume", action="store_true",
@@ -259,14 +259,14 @@ def _parser() -> argparse.ArgumentParser:
     child(sp)
     sp.add_argument("--id", required=True)
     sp.add_argument("--record", action="store_true", help="an observer takes part")
-    pacing(sp)
+    lockstep_timing(sp)
     testing(sp)
 
     sp = sub.add_parser("observer", help="(internal) the recording process")
     common(sp)
     child(sp)
     sp.add_argument("--out", required=True, metavar="RRD")
-    pacing(sp)                       # passed to every child; the observer is not paced
+    lockstep_timing(sp)              # passed to every child; the observer is not paced
     testing(sp)
     return p
 
