@@ -3,14 +3,13 @@
 from agentd.runtime.patience import Patience
 
 
-def test_needless_fetches_double_the_patience_up_to_the_cap():
+def test_each_needless_fetch_doubles_the_patience_up_to_the_cap():
     p = Patience(0.05, 1.0, 5.0)
     assert p.update(0, 0.0) == 0.05
-    assert p.update(3, 0.1) == 0.1          # one tick with needless fetches: doubled once
-    assert p.update(4, 0.2) == 0.2
-    for k in range(10):
-        p.update(5 + k, 0.3 + 0.1 * k)
-    assert p.seconds == 1.0
+    assert p.update(1, 0.1) == 0.1
+    assert p.update(3, 0.2) == 0.4          # two more in one tick: doubled twice
+    assert p.update(4, 0.3) == 0.8
+    assert p.update(10**6, 0.4) == 1.0      # many at once: the cap, no overflow
 
 
 def test_without_needless_fetches_it_decays_to_the_base_with_its_half_life():

@@ -5,8 +5,10 @@ A value that never comes (lost on a link, evicted from a full ring) must be fetc
 or the lockstep waits for nothing. A value that is merely late (64 agents sharing 2 CPUs,
 a slow link) arrives anyway, and fetching it is needless work: a query through the network,
 an answer, and the same value dropped as stale when it lands. The agent counts those
-needless fetches; each tick in which the count grew doubles the patience (up to a cap), and
-without them it decays back to the base with a fixed half-life. A lost value after quiet
+needless fetches; each of them doubles the patience (up to a cap), and without them it decays
+back to the base with a fixed half-life. (Until 2026-12-18 a tick doubled it once however
+many had come: on a ring of 64 agents on 2 CPUs the first 10 s of a 20 s run went at a
+third of the rate while it adapted, README "Failure behaviour".) A lost value after quiet
 times is fetched within the base time; under sustained lateness a loss costs at most the cap.
 """
 
@@ -24,7 +26,8 @@ class Patience:
         """The patience after a tick at `now` (seconds, any monotonic clock), given the
         number of needless fetches so far."""
         if needless_total > self._needless:
-            self.seconds = min(self.max_s, 2.0 * self.seconds)
+            grown = min(needless_total - self._needless, 64)     # 2**64: past any cap
+            self.seconds = min(self.max_s, self.seconds * 2.0 ** grown)
         elif self._last is not None and self.seconds > self.base_s:
             decay = 0.5 ** ((now - self._last) / self.half_life_s)
             self.seconds = max(self.base_s, self.seconds * decay)
