@@ -80,3 +80,6 @@ def test_a_pace_that_would_stall_the_neighbours_is_refused_before_anything_start
     assert shorter.stderr.strip().splitlines() == [
         f"error: {FIRST}: --pace: one step (dt = 0.01 s) would take 5 s of wall time, more "
         "than 2 s (a third of the stall timeout, 6 s)"]
+    too_short = agentd("launch", FIRST, "--stall-timeout", "0.5")
+    assert too_short.returncode == 2
+    assert "--stall-timeout: must be in [1, 86400] s, got 0.5" in too_short.stderr

@@ -150,7 +150,9 @@ def _parser() -> argparse.ArgumentParser:
                         help="at most X simulated seconds per wall-clock second (1: real "
                              "time, for a plant in the loop or a live view); default: as "
                              "fast as possible")
-        sp.add_argument("--stall-timeout", type=seconds, default=None, metavar="S",
+        sp.add_argument("--stall-timeout", default=None, metavar="S",
+                        type=_number_in(1.0, MAX_TIMEOUT_S, low_open=False, high_open=False,
+                                        unit=" s"),     # under 1 s: a busy CPU's waits
                         help="an agent waiting this long for one stage value fails the run "
                              f"(default {DEFAULT_STALL_S:g}; longer to give a neighbour's "
                              "host time to be resumed by hand)")
