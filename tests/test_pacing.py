@@ -69,7 +69,7 @@ def test_a_paced_run_takes_its_schedule_and_equals_the_unpaced_mathematics(tmp_p
         assert agent["run_s"] >= 2.0 - 0.01, agent          # 200 steps of 10 ms (step 0 free)
 
 
-def test_a_pace_that_would_stall_the_neighbours_is_refused_before_anything_starts():
+def test_a_pace_or_a_stall_timeout_that_cannot_work_is_refused_before_anything_starts():
     result = agentd("launch", FIRST, "--pace", "0.0005")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
