@@ -53,6 +53,7 @@ NUDGE_FETCH = 8               # tags a nudge asks for: a late value's successors
                               # a gap (a later value in) still asks for wire.MAX_PER_QUERY
 PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
 FETCH_TIMEOUT_S = 1.0
+LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per point
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
 IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
 
@@ -237,6 +238,11 @@ class Agent:
         n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
         pacer = self.pacer
         paced_tag = -1
+        # A neighbour's window query (a nudge, a catch-up) is answered here too, a few per
+        # point, instead of waiting for the control plane's next tick (up to 100 ms while
+        # the lockstep runs); a flood stays the control plane's, bounded per tick.
+        window_q, window_replies = self.window_q, self._window_replies
+        serve_here = LOCKSTEP_QUERIES > 0
         while node.tag <= final:
             if pacer is not None and node.tag % STAGES == 0 and node.tag != paced_tag:
                 paced_tag = node.tag
@@ -287,6 +293,8 @@ class Agent:
                 j = missing()
             if advance():
                 self._publish_batches()
+            if serve_here:
+                serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
             if every and node.tag % every == 0 and node.tag <= final:
                 self._checkpoints.put((node.step, node.snapshot()))
 

@@ -21,10 +21,11 @@ _HEAD = struct.Struct("<II")   # spill record: batch index, payload length
 
 
 def serve_queries(queryable: zenoh.Queryable,
-                  replies: Callable[[zenoh.Query], list[tuple[str, bytes]]]) -> int:
-    """Answer the queries waiting in a ring-channel queryable, at most QUERIES_PER_TICK;
-    returns how many were answered."""
-    for answered in range(QUERIES_PER_TICK):
+                  replies: Callable[[zenoh.Query], list[tuple[str, bytes]]],
+                  most: int = QUERIES_PER_TICK) -> int:
+    """Answer the queries waiting in a ring-channel queryable, at most `most`; returns how
+    many were answered."""
+    for answered in range(most):
         query = queryable.try_recv()
         if query is None:
             return answered
@@ -35,7 +36,7 @@ def serve_queries(queryable: zenoh.Queryable,
             pass                       # the querier went away, or a reply key is not its
         finally:
             query.drop()
-    return QUERIES_PER_TICK
+    return most
 
 
 class BatchHistory:
