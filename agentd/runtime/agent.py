@@ -237,19 +237,20 @@ class Agent:
         gap_fetched, final = -1, node.final
         n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
         pacer = self.pacer
-        paced_tag = -1
+
+        def stopping() -> bool:
+            return self._failure is not None
+
         # A neighbour's window query (a nudge, a catch-up) is answered here too, a few per
         # point, instead of waiting for the control plane's next tick (up to 100 ms while
         # the lockstep runs); a flood stays the control plane's, bounded per tick.
         window_q, window_replies = self.window_q, self._window_replies
-        serve_here = LOCKSTEP_QUERIES > 0
-        while node.tag <= final:
-            if pacer is not None and node.tag % STAGES == 0 and node.tag != paced_tag:
-                paced_tag = node.tag
+        while node.tag <= final:                 # one point per pass: advance() moves on
+            if pacer is not None and node.tag % STAGES == 0:
                 if self._catching_up:        # resumed: catch up at full speed, then pace
                     pacer.restart()
                 else:
-                    pacer.wait_for(node.step, lambda: self._failure is not None)
+                    pacer.wait_for(node.step, stopping)
             value = outgoing()
             if value is not None:
                 put(encode(me, value.step, value.stage, value.x, value.v))
@@ -293,8 +294,7 @@ class Agent:
                 j = missing()
             if advance():
                 self._publish_batches()
-            if serve_here:
-                serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
+            serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
             if every and node.tag % every == 0 and node.tag <= final:
                 self._checkpoints.put((node.step, node.snapshot()))
 
