@@ -188,7 +188,8 @@ def test_a_neighbour_that_stops_sending_fails_the_run_after_the_stall_timeout(tm
     """Without --restart, agent 3 stopped (SIGSTOP) mid-run: the first agent that waits for
     a value (from 3, or from 2, which waits for 3) gives up after --stall-timeout (2 s here,
     before the launcher's 5 s hang check), naming the sender, step and stage, and exits 4;
-    the launcher fails the run (exit 3) and leaves no child."""
+    the launcher fails the run (exit 3), names agent 3 as the one that had gone silent
+    (whichever agent timed out first), and leaves no child."""
     run_id = f"stall-{os.getpid()}"
     proc = subprocess.Popen(
         [sys.executable, "-m", "agentd", "launch", str(FIRST), "--run-id", run_id,
@@ -199,19 +200,24 @@ def test_a_neighbour_that_stops_sending_fails_the_run_after_the_stall_timeout(tm
             break
     victim = pids_of(run_id, "--id\x003\x00")[0]
     os.kill(victim, signal.SIGSTOP)
-    stopped, log = time.monotonic(), []
+    stopped, log, waited = time.monotonic(), [], 0.0
     for line in proc.stderr:
         log.append(line)
-        if "no stage value from" in line:
+        if "no stage value from" in line and not waited:
+            waited = time.monotonic() - stopped
+        if "stopping the run" in line:     # after the launcher looked for silent children
             break
-    waited = time.monotonic() - stopped
     os.kill(victim, signal.SIGCONT)
     _, rest = proc.communicate(timeout=60)
     err = "".join(log) + rest
     assert proc.returncode == 3, err
     assert waited >= 2.0 and "within 2 s" in err and "exited with code 4" in err, err
     assert "Traceback" not in err and not processes(run_id)
-    assert json.loads((tmp_path / "r.json").read_text())["status"] == "failed"
+    result = json.loads((tmp_path / "r.json").read_text())
+    assert result["status"] == "failed"
+    silent = [r for r in result["reasons"] if "silent" in r]
+    assert len(silent) == 1 and silent[0].startswith("agent 3 had been silent for "), result
+    assert f"launcher: {silent[0]}" in err, err
 
 
 @pytest.mark.process

@@ -53,6 +53,8 @@ NOT_RESTARTED = (2, 3, 5)
 HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed, once it
                               # has spoken; before its first line it has start_timeout (a
                               # restarted observer reads the recording so far first)
+SILENT_AFTER_S = 1.5          # a live child reports every 0.5 s: silent this long when the
+                              # run fails, it is named as the likely cause (a stopped agent)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
 EXIT_BAD_INPUT = 2
 PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
@@ -107,6 +109,7 @@ class Launcher:
         self.topo, self.opts, self.net = topo, opts, net
         self.children: list[Child] = []
         self.failed: list[tuple[str, int]] = []
+        self.silent: list[str] = []              # children silent when the run failed
         self.interrupted = False
         self._stop = asyncio.Event()
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
@@ -179,6 +182,7 @@ class Launcher:
         if code == 0 or self._stop.is_set():
             return
         self.failed.append((child.name, code))
+        self._note_silent()
         if code == EXIT_START_TIMEOUT:
             # The others are at their own start barriers: let each one report whom it
             # missed (bounded), then stop the rest.
@@ -187,6 +191,19 @@ class Launcher:
         else:
             self._say(f"launcher: {child.name} exited with code {code}; stopping the run")
         self._stop.set()
+
+    def _note_silent(self) -> None:
+        """When the first child fails: the running children that have been silent for
+        SILENT_AFTER_S. An agent that waited in vain names the sender it missed, which may
+        itself be waiting; the one that stopped (SIGSTOP, a hang) is the one not talking."""
+        if self.failed[1:]:
+            return
+        now = time.monotonic()
+        for c in self.children:
+            if c.proc.returncode is None and c.spoke and now - c.heard > SILENT_AFTER_S:
+                self.silent.append(f"{c.name} had been silent for {now - c.heard:.1f} s "
+                                   "when the run failed (stopped or hung?)")
+                self._say(f"launcher: {self.silent[-1]}")
 
     def _may_restart(self, child: Child, code: int) -> bool:
         s = self.topo.settings
@@ -428,7 +445,7 @@ class Launcher:
             reasons = [f"agent {e['id']}: state became non-finite at step {e['step']} "
                        f"(t = {e['t']:.6g} s)" for c in self.children for e in c.events
                        if e.get("event") == "non_finite"]
-            reasons += [f"{n} exited with code {c}" for n, c in self.failed]
+            reasons += [f"{n} exited with code {c}" for n, c in self.failed] + self.silent
             self._say(f"launcher: run failed: {reasons[0] if reasons else names}")
             if any(c == EXIT_START_TIMEOUT for _, c in self.failed):
                 self._say(self._where_we_looked())
