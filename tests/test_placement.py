@@ -64,6 +64,13 @@ def _threads(pid: int) -> dict[str, set[str]]:
     return out
 
 
+def test_children_get_the_handover_runtime_unless_the_user_sets_zenoh_runtime(monkeypatch):
+    monkeypatch.delenv(placement.RUNTIME_ENV, raising=False)
+    assert placement.runtime_environment() == {"ZENOH_RUNTIME": placement.HANDOVER_RUNTIME}
+    monkeypatch.setenv(placement.RUNTIME_ENV, "(rx: (worker_threads: 1))")
+    assert placement.runtime_environment() == {"ZENOH_RUNTIME": "(rx: (worker_threads: 1))"}
+
+
 @TWO_CPUS
 @pytest.mark.process
 @pytest.mark.parametrize("mode", ["split", "none"])
@@ -74,7 +81,9 @@ def test_split_puts_the_lockstep_thread_alone_on_its_half(tmp_path, mode):
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
                              "--t-end", "60", "--run-id", run_id, "--quiet",
                              "--placement", mode, "--run-dir", str(tmp_path / "run")],
-                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            env={k: v for k, v in os.environ.items()
+                                 if k != placement.RUNTIME_ENV})
     try:
         seen: dict[str, set[str]] = {}
         deadline = time.monotonic() + 60
@@ -84,6 +93,9 @@ def test_split_puts_the_lockstep_thread_alone_on_its_half(tmp_path, mode):
             time.sleep(0.05)
         assert "lockstep" in seen, seen
         assert any(name.startswith("rx") for name in seen), seen       # Zenoh's threads
+        # its acceptor and network runtimes handed over to rx (placement.HANDOVER_RUNTIME;
+        # the launcher's own session, with Zenoh's defaults, has acc-0 and net-0)
+        assert not any(name.startswith(("acc-", "net-")) for name in seen), seen
         everything = {c for lists in seen.values() for c in lists}
         if mode == "split":
             assert seen["lockstep"] == {_as_list(lockstep)}

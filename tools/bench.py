@@ -73,7 +73,9 @@ def floor(n: int, rounds: int, *levers: str) -> dict:
 
 
 LEVERS = [("agentd's configuration (split placement, express stage publisher, Zenoh's "
-           "threads, ring channel, Unix sockets)", []),
+           "acc and net handed over to its rx workers, ring channel, Unix sockets)", []),
+          ("Zenoh's own runtime threads (acc and net each on their own thread)",
+           ["--runtime", "zenoh"]),
           ("no CPU placement (the kernel places every thread; agentd: --placement none)",
            ["--placement", "none"]),
           ("one Zenoh worker thread for rx/acc/net (not used: see placement.py)",

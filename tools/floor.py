@@ -3,7 +3,7 @@ lockstep (no mathematics, no recording), with agentd's session settings and code
 
     python tools/floor.py --agents 4 --rounds 20000
         [--recv fifo|ring|ring-poll|queue|asyncio|direct] [--express | --no-express]
-        [--lowlatency] [--runtime RON|default] [--placement auto|split|spread|none]
+        [--lowlatency] [--runtime RON|one-worker|zenoh] [--placement auto|split|spread|none]
         [--links unix|tcp] [--hub-routed] [--graph TOPOLOGY.toml]
 
 Process i listens to process i-1 only (or, with `--graph`, to its agent's in-neighbours in a
@@ -19,7 +19,8 @@ blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop)
 Python thread; the publish happens on Zenoh's thread).
 Process configurations (issue #12's levers): publisher `--express`/`--no-express`
 (default: as agentd's stage publisher, placement.py), Zenoh's low-latency
-transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value),
+transport (`--lowlatency`), Zenoh's runtime threads (`--runtime`, the ZENOH_RUNTIME value;
+by default agentd's, placement.HANDOVER_RUNTIME),
 CPU placement (`--placement`, as agentd's: by default `split` up to MESH_LIMIT members, the
 rounds' thread on one half of the CPUs and Zenoh's threads on the other; `spread`: one CPU
 per member; `none`), loopback TCP links instead of Unix sockets
@@ -50,10 +51,12 @@ from agentd.runtime.placement import (
     MESH_LIMIT,
     ONE_WORKER,
     PLACEMENTS,
+    RUNTIME_ENV,
     child_environment,
     pin_lockstep_thread,
     pin_self,
     resolve,
+    runtime_environment,
 )
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
@@ -227,9 +230,11 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
              *(["--unix-dir", private] if private else []),
              *(["--hub-routed"] if opts.hub_routed else []),
              *(["--graph", opts.graph] if opts.graph else [])]
-    env = {k: v for k, v in os.environ.items() if k != "ZENOH_RUNTIME"}
-    if opts.runtime:
-        env["ZENOH_RUNTIME"] = ONE_WORKER if opts.runtime == "one-worker" else opts.runtime
+    env = {**os.environ, **runtime_environment()}          # agentd's, as its launcher sets it
+    if opts.runtime == "zenoh":
+        env.pop(RUNTIME_ENV)                                # Zenoh's own threads
+    elif opts.runtime:
+        env[RUNTIME_ENV] = ONE_WORKER if opts.runtime == "one-worker" else opts.runtime
     procs: list[subprocess.Popen] = []
     try:
         procs += [subprocess.Popen(
@@ -248,7 +253,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     wall = max(r["wall_s"] for r in results)
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
-            "runtime": opts.runtime or "zenoh", "placement": opts.placement,
+            "runtime": opts.runtime or "agentd", "placement": opts.placement,
             "links": opts.links, "hub_routed": opts.hub_routed,
             "graph": opts.graph, "agents": n, "rounds": rounds, "wall_s": wall,
             "received": sum(r["received"] for r in results),
@@ -284,8 +289,8 @@ def parser() -> argparse.ArgumentParser:
                    help="express publisher (default: as agentd's stage publisher, express "
                         "under the split placement with few members per CPU)")
     p.add_argument("--lowlatency", action="store_true")
-    p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON, or 'one-worker'; "
-                   "without: Zenoh's own threads, as agentd)")
+    p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON; 'one-worker'; "
+                   "'zenoh': Zenoh's own threads; without: agentd's, placement.py)")
     p.add_argument("--hub-routed", action="store_true",
                    help="members are clients of one router (agentd above MESH_LIMIT)")
     p.add_argument("--placement", choices=PLACEMENTS, default="auto",

@@ -37,7 +37,12 @@ from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV
-from agentd.runtime.placement import MESH_LIMIT, child_environment, resolve
+from agentd.runtime.placement import (
+    MESH_LIMIT,
+    child_environment,
+    resolve,
+    runtime_environment,
+)
 from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 from agentd.runtime.zygote import ForkedProcess, Zygote
@@ -127,7 +132,7 @@ class Launcher:
         index = next((k for k, c in enumerate(self.children) if c.command == cmd),
                      len(self.children))               # a restarted child keeps its CPU
         placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT)
-        env = {**os.environ, PARENT_ENV: str(os.getpid()),
+        env = {**os.environ, PARENT_ENV: str(os.getpid()), **runtime_environment(),
                **child_environment(index, placement, role=cmd[3],
                                    agents=len(self._local_agents()))}
         if self._zygote is not None and cmd[:3] == [sys.executable, "-m", "agentd"]:

@@ -16,9 +16,9 @@ lockstep 1.3-1.4x as fast as `none` with ~25 % less CPU per agent-stage (the Pyt
 and Zenoh's threads stop evicting each other's caches; each half runs the same code for
 every process), `spread` like `none`; a 16-agent ring with chords 1.15-1.25x; at 64 agents
 (clients of a router) no gain, hence `none` there. Pinning changes no arithmetic: results
-are bit-identical under every placement. Zenoh's runtime threads stay Zenoh's own unless
-the user sets ZENOH_RUNTIME (passed through to the children). AGENTD_PIN_CPUS=0 turns all
-pinning off.
+are bit-identical under every placement. Zenoh's acceptor and network runtimes are handed
+over to its rx workers (HANDOVER_RUNTIME below) unless the user sets ZENOH_RUNTIME, which
+is then passed through to the children as it is. AGENTD_PIN_CPUS=0 turns all pinning off.
 
 Measured, not used (BENCHMARKS.md, section 8): handing Zenoh's rx/acc/net work to one app
 worker thread (ONE_WORKER below) raised the lockstep rate by ~30 %, but a peer that stops
@@ -48,6 +48,15 @@ EXPRESS_ENV = "AGENTD_EXPRESS_STAGES"
 CPU_ENV = "AGENTD_CPU"             # spread: the CPU a child pins itself to
 SPLIT_ENV = "AGENTD_CPU_SPLIT"     # split: "<other CPUs>/<lockstep CPUs>", e.g. "0/1"
 PIN_ENV = "AGENTD_PIN_CPUS"
+# Zenoh's runtime threads in every child (ZENOH_RUNTIME, unless the user sets it): Zenoh's
+# acceptor and network tasks run on its two rx workers instead of a thread each, 4 Zenoh
+# threads per process instead of 6. Measured on 2 cores (BENCHMARKS.md, ninth pass), the
+# floor at N = 4 under split, five alternating runs each: 2.3-2.9e4 agent-stages/s with
+# 63-68 us of CPU per agent-stage, against 2.0-2.2e4 and 71-85 us with Zenoh's own.
+# Nothing that can block runs on those workers: every handler is a ring channel, and the
+# puts that may wait (towards a stopped peer) are made by agentd's own threads.
+RUNTIME_ENV = "ZENOH_RUNTIME"
+HANDOVER_RUNTIME = "(net: (handover: rx), acc: (handover: rx))"
 # Measured, not used (see above): one Zenoh worker thread doing rx, acc and net.
 ONE_WORKER = ("(rx: (handover: app), net: (handover: app), acc: (handover: app), "
               "app: (worker_threads: 1))")
@@ -82,6 +91,11 @@ def child_environment(index: int, placement: str, role: str, agents: int
             env[EXPRESS_ENV] = "1"
         return env
     return {}
+
+
+def runtime_environment() -> dict[str, str]:
+    """ZENOH_RUNTIME for a child: the user's, if set, else HANDOVER_RUNTIME."""
+    return {RUNTIME_ENV: os.environ.get(RUNTIME_ENV, HANDOVER_RUNTIME)}
 
 
 def express_for(agents: int, lockstep_cpus: int) -> bool:
