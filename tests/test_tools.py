@@ -98,3 +98,16 @@ def test_cpu_by_thread_sees_a_busy_thread_and_an_idle_one():
                             "--", sys.executable, "-c", "import time; time.sleep(0.6)"],
                            capture_output=True, text=True, timeout=60)
     assert json.loads(short.stdout)["ended"] == 1         # said, not silently left out
+
+
+def test_lowlatency_loss_counts_what_arrives():
+    """With Zenoh's default transport every put arrives, over both kinds of link (what
+    the low-latency transport does with the same puts is BENCHMARKS.md's, not asserted)."""
+    for links in ("tcp", "unix"):
+        out = subprocess.run([sys.executable, str(ROOT / "tools" / "lowlatency_loss.py"),
+                              "--links", links, "--count", "50", "100", "70000"],
+                             capture_output=True, text=True, timeout=60)
+        assert out.returncode == 0, out.stderr
+        rows = [json.loads(line) for line in out.stdout.splitlines()]
+        assert [(r["size"], r["sent"], r["received"]) for r in rows] == [
+            (100, 50, 50), (70000, 50, 50)], rows
