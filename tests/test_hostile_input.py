@@ -133,6 +133,22 @@ def test_bad_launch_options(args, needle):
     assert needle in result.stderr and "Traceback" not in result.stderr
 
 
+@pytest.mark.parametrize(("value", "needle"), [
+    ("garbage((", "AbstractRuntimeParam"),               # not RON for Zenoh's runtimes
+    ("(rx: (worker_threads: 0))", "cannot be set to 0"),  # panics in Zenoh's own threads
+])
+def test_a_bad_zenoh_runtime_is_refused_before_anything_starts(value, needle, tmp_path):
+    """ZENOH_RUNTIME replaces agentd's (placement.HANDOVER_RUNTIME) in every child: one
+    Zenoh cannot start with is one line, exit 2, before any agent (no JSON result, which
+    the launcher writes once it runs)."""
+    result = agentd("launch", FIRST, "--json", tmp_path / "r.json", timeout=60,
+                    env={"ZENOH_RUNTIME": value})
+    assert result.returncode == 2, result.stderr
+    lines = result.stderr.splitlines()
+    assert len(lines) == 1 and lines[0].startswith(f"error: ZENOH_RUNTIME={value!r}: "), lines
+    assert needle in lines[0] and not (tmp_path / "r.json").exists()
+
+
 def test_output_paths_are_checked_before_anything_starts(tmp_path):
     existing = tmp_path / "old.rrd"
     existing.write_bytes(b"keep me")

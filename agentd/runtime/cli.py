@@ -30,6 +30,7 @@ from agentd.formats.topology import (
 from agentd.runtime.errors import InputError
 from agentd.runtime.network_checks import host_part, network, secure_network
 from agentd.runtime.placement import MESH_LIMIT, PLACEMENTS
+from agentd.runtime.zenoh_config import ZenohConfigError
 
 EXIT_BAD_INPUT = 2
 EXIT_RUN_FAILED = 4
@@ -603,7 +604,7 @@ def main(argv: list[str] | None = None) -> int:
         for problem in exc.problems:
             print(f"error: {printable(problem)}", file=sys.stderr)
         return EXIT_BAD_INPUT
-    except InputError as exc:
+    except (InputError, ZenohConfigError) as exc:   # the latter: a child's own session
         print(f"error: {printable(str(exc))}", file=sys.stderr)
         return EXIT_BAD_INPUT
     except BrokenPipeError:

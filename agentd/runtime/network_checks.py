@@ -9,7 +9,9 @@ import argparse
 import errno
 import ipaddress
 import json
+import os
 import socket
+import subprocess
 import sys
 from dataclasses import replace
 from pathlib import Path
@@ -33,9 +35,55 @@ def network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
         raise InputError(f"--zenoh-config/--connect/--listen: {exc}") from None
     if launch:
         insecure_check(args, net)
+        runtime_check()
     for endpoint in net.listen:
         check_listen(endpoint)
     return net
+
+
+# Two sessions with agentd's defaults (multicast off), one listening on a free 127.0.0.1
+# port, the other linked to it, so that every Zenoh runtime starts; in a child process: a
+# bad ZENOH_RUNTIME makes Zenoh panic there, with its backtrace, not here.
+RUNTIME_PROBE = """
+import sys, time
+import zenoh
+from agentd.runtime.launcher import free_loopback_endpoint
+from agentd.runtime.zenoh_config import NetworkOptions, open_session
+endpoint = free_loopback_endpoint()
+a = open_session(NetworkOptions(listen=(endpoint,)))
+b = open_session(NetworkOptions(connect=(endpoint,)))
+deadline = time.monotonic() + 10
+while not list(b.info.peers_zid()) and time.monotonic() < deadline:
+    time.sleep(0.01)
+linked = bool(list(b.info.peers_zid()))
+b.close()
+a.close()
+sys.exit(0 if linked else 3)
+"""
+
+
+def runtime_check() -> None:
+    """A user's ZENOH_RUNTIME (passed to every child) must be one Zenoh can start with."""
+    value = os.environ.get("ZENOH_RUNTIME")
+    if value is None:
+        return
+    try:
+        probe = subprocess.run([sys.executable, "-c", RUNTIME_PROBE], capture_output=True,
+                               text=True, timeout=30, env={**os.environ,
+                                                            "RUST_BACKTRACE": "0"})
+    except subprocess.TimeoutExpired:
+        raise InputError(f"ZENOH_RUNTIME={value!r}: a Zenoh session did not open with it "
+                         "within 30 s") from None
+    panicked = "panicked at" in probe.stderr      # a Zenoh thread's panic ends no process
+    if probe.returncode == 3 and not panicked:
+        raise InputError(f"ZENOH_RUNTIME={value!r}: two Zenoh sessions did not link with it "
+                         "within 10 s")
+    if probe.returncode != 0 or panicked:
+        lines = probe.stderr.splitlines()
+        after = [lines[k + 1] for k, line in enumerate(lines[:-1]) if "panicked at" in line]
+        why = (after or lines[-1:] or ["no message"])[0].strip()
+        raise InputError(f"ZENOH_RUNTIME={value!r}: not a usable Zenoh runtime setting "
+                         f"(RON, e.g. '(rx: (worker_threads: 2))'): {why}")
 
 
 def check_listen(endpoint: str) -> None:

@@ -7,6 +7,7 @@ to, multicast scouting, or a user's own JSON5 file (which replaces agentd's defa
 from __future__ import annotations
 
 import json
+import os
 from dataclasses import dataclass
 
 import zenoh
@@ -124,4 +125,16 @@ def _insert(config: zenoh.Config, key: str, value: object) -> None:
 
 
 def open_session(options: NetworkOptions) -> zenoh.Session:
-    return zenoh.open(build(options))
+    config = build(options)
+    try:
+        return zenoh.open(config)
+    except BaseException as exc:       # a Rust panic arrives as pyo3's PanicException
+        if type(exc).__name__ != "PanicException":
+            raise
+        said = str(exc).splitlines()[0] if str(exc) else "no message"
+        runtime = os.environ.get("ZENOH_RUNTIME")
+        if runtime is None:
+            raise ZenohConfigError(f"Zenoh panicked opening a session: {said}") from None
+        raise ZenohConfigError(f"ZENOH_RUNTIME={runtime!r}: not a usable Zenoh runtime "
+                               f"setting (RON, e.g. '(rx: (worker_threads: 2))'): {said}"
+                               ) from None
