@@ -19,6 +19,7 @@ from pathlib import Path
 from agentd.core.spec import Topology
 from agentd.formats.topology import HOST_PATTERN
 from agentd.runtime.errors import InputError
+from agentd.runtime.placement import RUNTIME_ENV
 from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
 
 
@@ -46,7 +47,6 @@ def network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
 # bad ZENOH_RUNTIME makes Zenoh panic there, with its backtrace, not here.
 RUNTIME_PROBE = """
 import sys, time
-import zenoh
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 endpoint = free_loopback_endpoint()
@@ -64,7 +64,7 @@ sys.exit(0 if linked else 3)
 
 def runtime_check() -> None:
     """A user's ZENOH_RUNTIME (passed to every child) must be one Zenoh can start with."""
-    value = os.environ.get("ZENOH_RUNTIME")
+    value = os.environ.get(RUNTIME_ENV)
     if value is None:
         return
     try:

@@ -13,6 +13,7 @@ from dataclasses import dataclass
 import zenoh
 
 from agentd.runtime.keys import TlsFiles
+from agentd.runtime.placement import RUNTIME_ENV
 
 LOOPBACK_LISTEN = "tcp/127.0.0.1:0"
 
@@ -132,7 +133,7 @@ def open_session(options: NetworkOptions) -> zenoh.Session:
         if type(exc).__name__ != "PanicException":
             raise
         said = str(exc).splitlines()[0] if str(exc) else "no message"
-        runtime = os.environ.get("ZENOH_RUNTIME")
+        runtime = os.environ.get(RUNTIME_ENV)
         if runtime is None:
             raise ZenohConfigError(f"Zenoh panicked opening a session: {said}") from None
         raise ZenohConfigError(f"ZENOH_RUNTIME={runtime!r}: not a usable Zenoh runtime "
