@@ -194,11 +194,13 @@ def in_neighbours(i: int, n: int, graph: str | None) -> tuple[str, list[str]]:
     return me, [j for j, _ in topo.graph.in_neighbours(me)]
 
 
+# Zenoh's low-latency transport (it needs QoS off), as NetworkOptions.tuning.
+LOWLATENCY = json.dumps({"transport/unicast/lowlatency": True,
+                         "transport/unicast/qos/enabled": False})
+
+
 def tuning(opts: argparse.Namespace) -> str | None:
-    if not opts.lowlatency:
-        return None
-    return json.dumps({"transport/unicast/lowlatency": True,
-                       "transport/unicast/qos/enabled": False})
+    return LOWLATENCY if opts.lowlatency else None
 
 
 def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | None = None

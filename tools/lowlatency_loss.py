@@ -20,6 +20,7 @@ import threading
 import time
 
 import zenoh
+from floor import LOWLATENCY  # tools/floor.py, beside this file
 
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -60,8 +61,7 @@ def main() -> None:
     p.add_argument("--links", choices=["tcp", "unix"], default="tcp")
     p.add_argument("--count", type=int, default=200)
     a = p.parse_args()
-    tuning = json.dumps({"transport/unicast/lowlatency": True,
-                         "transport/unicast/qos/enabled": False}) if a.lowlatency else None
+    tuning = LOWLATENCY if a.lowlatency else None
     for size in a.sizes:
         private = tempfile.mkdtemp(prefix="agentd-lowlatency-") if a.links == "unix" else None
         endpoint = (f"unixsock-stream/{private}/l.sock" if private

@@ -20,7 +20,7 @@ from agentd.core.spec import Topology
 from agentd.formats.topology import HOST_PATTERN
 from agentd.runtime.errors import InputError
 from agentd.runtime.placement import RUNTIME_ENV
-from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, build
+from agentd.runtime.zenoh_config import NetworkOptions, ZenohConfigError, bad_runtime, build
 
 
 def network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
@@ -82,8 +82,7 @@ def runtime_check() -> None:
         lines = probe.stderr.splitlines()
         after = [lines[k + 1] for k, line in enumerate(lines[:-1]) if "panicked at" in line]
         why = (after or lines[-1:] or ["no message"])[0].strip()
-        raise InputError(f"ZENOH_RUNTIME={value!r}: not a usable Zenoh runtime setting "
-                         f"(RON, e.g. '(rx: (worker_threads: 2))'): {why}")
+        raise InputError(bad_runtime(value, why))
 
 
 def check_listen(endpoint: str) -> None:

@@ -136,6 +136,10 @@ def open_session(options: NetworkOptions) -> zenoh.Session:
         runtime = os.environ.get(RUNTIME_ENV)
         if runtime is None:
             raise ZenohConfigError(f"Zenoh panicked opening a session: {said}") from None
-        raise ZenohConfigError(f"ZENOH_RUNTIME={runtime!r}: not a usable Zenoh runtime "
-                               f"setting (RON, e.g. '(rx: (worker_threads: 2))'): {said}"
-                               ) from None
+        raise ZenohConfigError(bad_runtime(runtime, said)) from None
+
+
+def bad_runtime(value: str, why: str) -> str:
+    """The one line for a ZENOH_RUNTIME Zenoh cannot start with."""
+    return (f"{RUNTIME_ENV}={value!r}: not a usable Zenoh runtime setting (RON, e.g. "
+            f"'(rx: (worker_threads: 2))'): {why}")
