@@ -252,6 +252,28 @@ def test_children_stop_cleanly_when_the_launcher_is_killed(tmp_path):
     assert check.returncode == 0, check.stderr
 
 
+def test_a_launcher_whose_readers_are_gone_finishes_the_run_and_its_json(tmp_path):
+    """`agentd launch ... | head -1`: the reader of the launcher's output goes away. Its
+    progress lines and summary are then lost, but the run goes on to its end, the JSON
+    result and the recording are written, and the exit code is the run's (1: not
+    reached over 20 s). Before 2026-12-19 the summary's BrokenPipeError ended the
+    launcher before it wrote the JSON, with exit 0."""
+    rec, out = tmp_path / "r.rrd", tmp_path / "r.json"
+    run_id = f"readers-gone-{os.getpid()}"
+    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
+                             "--t-end", "20", "--record", str(rec), "--json", str(out),
+                             "--run-id", run_id],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    proc.stderr.readline()                   # the first progress line: running
+    proc.stdout.close()
+    proc.stderr.close()
+    assert proc.wait(timeout=120) == 1
+    result = json.loads(out.read_text())
+    assert result["status"] == "not-reached" and result["run_id"] == run_id
+    assert not processes(run_id)
+    assert_every_step_recorded(rrd.read(str(rec)), with_overrides(load(FIRST), t_end=20.0))
+
+
 def test_a_state_that_becomes_non_finite_stops_the_run_with_its_name(tmp_path):
     data = shipped(FIRST)
     data["run"]["t_end"] = 20.0

@@ -36,7 +36,7 @@ from agentd.core.summary import format_table, summarize
 from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
-from agentd.runtime.lifecycle import PARENT_ENV
+from agentd.runtime.lifecycle import PARENT_ENV, say, show
 from agentd.runtime.placement import (
     MESH_LIMIT,
     child_environment,
@@ -252,7 +252,7 @@ class Launcher:
                 self.failed.append((c.name, c.proc.returncode))
 
     def _say(self, text: str) -> None:
-        print(text, file=sys.stderr, flush=True)
+        say(text)            # a reader gone (`| head`) must not end the run or lose its JSON
 
     async def _progress(self) -> None:
         steps = self.topo.settings.n_steps
@@ -271,8 +271,7 @@ class Launcher:
                 total = len(self.topo.agents) * batch_count(steps,
                                                             self.topo.settings.telemetry_batch)
                 line += f"  recorded {observer.step}/{total} batches"
-            print(f"\r{line}" if tty else line, end="" if tty else "\n", file=sys.stderr,
-                  flush=True)
+            say(f"\r{line}" if tty else line, end="" if tty else "\n")
 
     async def _terminate(self) -> None:
         """SIGTERM to every child still running; SIGKILL after a grace period (longer for
@@ -354,7 +353,7 @@ class Launcher:
             hub.close()
             self._remove_private_dir()
         if sys.stderr.isatty() and not self.opts.quiet:
-            print(file=sys.stderr)
+            say("")
         return self._report(time.perf_counter() - self.t0)
 
     def _hub_and_children(self) -> tuple[NetworkOptions, NetworkOptions]:
@@ -474,16 +473,16 @@ class Launcher:
         summary = None
         if len(finals) == len(self.topo.agents):
             summary = summarize(self.topo, finals)
-            print(format_table(summary, extra))
+            show(format_table(summary, extra))
         else:
-            print(f"{self.topo.name}: this host ran agents {', '.join(local) or 'none'}; "
-                  "the summary is printed on the host that records")
+            show(f"{self.topo.name}: this host ran agents {', '.join(local) or 'none'}; "
+                 "the summary is printed on the host that records")
             for i in local:
-                print(f"  agent {i}: final state {results[i]['state'][:2]}")
-        print(f"wall time {wall:.2f} s for {len(local)} agent processes, run id "
-              f"{self.opts.run_id}")
+                show(f"  agent {i}: final state {results[i]['state'][:2]}")
+        show(f"wall time {wall:.2f} s for {len(local)} agent processes, run id "
+             f"{self.opts.run_id}")
         if observer:
-            print(f"recorded {observer['scalars']} scalars to {observer['path']}")
+            show(f"recorded {observer['scalars']} scalars to {observer['path']}")
         reached = summary is None or summary["reached"]
         status = "reached" if summary and reached else "not-reached" if summary else "completed"
         estimate = self.opts.error_estimate() if self.opts.error_estimate else None

@@ -35,10 +35,18 @@ def emit(event: str, **fields: object) -> None:
         pass
 
 
-def say(text: str) -> None:
+def say(text: str, end: str = "\n") -> None:
     """One line for humans on stderr; lost if nobody reads."""
     try:
-        print(text, file=sys.stderr, flush=True)
+        print(text, end=end, file=sys.stderr, flush=True)
+    except (OSError, ValueError):
+        pass
+
+
+def show(text: str) -> None:
+    """One line of a result for humans on stdout; lost if nobody reads."""
+    try:
+        print(text, flush=True)
     except (OSError, ValueError):
         pass
 
