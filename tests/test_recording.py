@@ -6,13 +6,14 @@ from __future__ import annotations
 import random
 
 import numpy as np
+import pytest
 
 from agentd.core.memory_network import MemoryNetwork
 from agentd.core.node import build_node
 from agentd.formats import recording, rrd
 from agentd.formats.topology import load, with_overrides
 
-from conftest import SECOND
+from conftest import FIRST, SECOND
 
 
 def batches_of(topo) -> list:
@@ -63,3 +64,33 @@ def test_rows_already_present_are_left_out_of_batches_written_together(tmp_path)
     steps, values = partial.series["x/1"]
     assert steps.tolist() == list(range(150, 351))
     assert values.tobytes() == full.series["x/1"][1][150:].tobytes()
+
+
+def test_a_segment_cut_short_mid_frame_is_cut_back_to_its_whole_frames(tmp_path):
+    """A writer killed mid-frame (host B of test_lan's resume test): Rerun reads none of
+    the file; cut back to its whole frames it reads, and holds what the merge keeps (a
+    resumed observer then records exactly the rows it lacks, never a row twice)."""
+    import os
+    import subprocess
+    import sys
+
+    from agentd.formats import rrd
+    whole = tmp_path / "whole.rrd"
+    done = subprocess.run([sys.executable, "-m", "agentd", "simulate", str(FIRST),
+                           "--t-end", "5", "--record", str(whole)], capture_output=True)
+    assert done.returncode in (0, 1), done.stderr
+    full = rrd.read(str(whole))
+    seg = tmp_path / "r.rrd.part0"
+    seg.write_bytes(whole.read_bytes()[: int(whole.stat().st_size * 0.6)])
+    try:
+        rrd.read(str(seg))
+        pytest.fail("a file cut at 60 % read whole")     # not mid-frame: pick another cut
+    except RuntimeError as exc:
+        assert rrd.cut_to_whole_frames(seg, str(exc))
+    assert not rrd.cut_to_whole_frames(seg, "some other error")
+    kept = rrd.read(str(seg))
+    assert 0 < sum(len(s) for s, _ in kept.series.values()) < sum(
+        len(s) for s, _ in full.series.values())
+    for entity, (steps, _) in kept.series.items():   # a prefix of what was written
+        assert set(steps.tolist()) <= set(full.series[entity][0].tolist())
+    assert os.path.getsize(seg) < int(whole.stat().st_size * 0.6)

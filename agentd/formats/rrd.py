@@ -9,6 +9,7 @@ whichever is there.
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 import warnings
@@ -45,6 +46,22 @@ def segments(path: str) -> list[Path]:
     """The unmerged segments of a recording, in order."""
     found = Path(path).parent.glob(Path(path).name + ".part*")
     return sorted((p for p in found if p.suffix[5:].isdigit()), key=lambda p: int(p.suffix[5:]))
+
+
+# A writer killed mid-frame leaves a last message cut short; Rerun then reads none of the
+# file, while `rerun rrd optimize --continue-on-error` (compact) keeps the frames before it.
+_CUT_SHORT = re.compile(r"Message payload \(start (\d+), length \d+\) exceeds file size")
+MESSAGE_HEADER = 16       # an RRD message's header before its payload: kind, length (u64)
+
+
+def cut_to_whole_frames(path: Path, why: str) -> bool:
+    """Truncate a segment whose last message is cut short (`why`: Rerun's error) to the
+    frames before it, which the merge keeps as well; False if `why` is another error."""
+    m = _CUT_SHORT.search(why)
+    if m is None or int(m.group(1)) < MESSAGE_HEADER:
+        return False
+    os.truncate(path, int(m.group(1)) - MESSAGE_HEADER)
+    return True
 
 
 def compact(parts: list[Path], target: str, timeout: float = 120.0) -> str | None:

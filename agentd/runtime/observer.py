@@ -339,8 +339,14 @@ class Observer:
             try:
                 got = rrd.read(str(seg))
             except Exception as exc:  # a segment cut short mid-write: use what we can
-                say(f"observer: segment {seg} unreadable ({exc}); its rows are fetched again")
-                continue
+                try:
+                    if not rrd.cut_to_whole_frames(seg, str(exc)):
+                        raise
+                    got = rrd.read(str(seg))
+                except Exception as exc:
+                    say(f"observer: segment {seg} unreadable ({exc}); its rows are fetched "
+                        "again")
+                    continue
             for entity, (steps, _) in got.series.items():
                 self.present.setdefault(entity, set()).update(steps.tolist())
         size = self.topo.settings.telemetry_batch
