@@ -32,6 +32,18 @@ def test_auto_is_split_for_a_peer_mesh_and_none_above_it(monkeypatch):
     assert placement.resolve("auto", 4, 16) == "none"       # one CPU: nothing to split
 
 
+def test_the_sparse_mesh_links_every_edge_once_from_its_later_end():
+    ids = ["a", "b", "c", "d", "e"]
+    # a ring a->b->c->d->a, a pair in both directions (a<->b), a chord, a self-loop, and an
+    # edge to an agent started on another host (not in ids): e has no neighbour here
+    edges = [("a", "b"), ("b", "c"), ("c", "d"), ("d", "a"), ("b", "a"), ("a", "c"),
+             ("c", "c"), ("e", "x")]
+    links = placement.sparse_links(ids, edges)
+    assert links == [[], [0], [0, 1], [0, 2], []]
+    made = sorted((ids[j], ids[k]) for k, before in enumerate(links) for j in before)
+    assert made == [("a", "b"), ("a", "c"), ("a", "d"), ("b", "c"), ("c", "d")]
+
+
 def test_child_environments(monkeypatch):
     monkeypatch.setattr(placement, "_cpus", lambda: [0, 1, 2, 5])
     monkeypatch.delenv(placement.PIN_ENV, raising=False)

@@ -14,11 +14,13 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from agentd.core.generate import ring_with_chords
 from agentd.core.node import build_node
 from agentd.core.reference import simulate
 from agentd.formats import checkpoint, rrd
 from agentd.formats.recording import signal_paths
-from agentd.formats.topology import load, with_overrides
+from agentd.formats.topology import load, to_toml, with_overrides
+from agentd.runtime.placement import MESH_LIMIT
 
 from conftest import FIRST, SECOND, processes
 
@@ -146,6 +148,29 @@ def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, t_en
         topo = with_overrides(topo, coupling="hold")
     assert_bit_identical(topo, data, tmp_path / "r.rrd")
     assert not list((tmp_path / "run").glob("agent-*/ckpt-*")), "checkpoints left"
+
+
+@pytest.mark.process
+@pytest.mark.slow
+def test_above_the_mesh_limit_the_sparse_mesh_survives_kills_and_a_stop(tmp_path):
+    """MESH_LIMIT + 4 agents (a ring with chords) and the observer: the children link along
+    the graph's edges only (placement.sparse_links). Each agent's Zenoh peers at its start
+    barrier are its graph neighbours and the observer, a restarted one's too; the five
+    faults of faulty_run are survived and the run ends bit-identical, every step recorded
+    once."""
+    path = tmp_path / "ring.toml"
+    path.write_text(to_toml(ring_with_chords(MESH_LIMIT + 4, t_end=6.0, seed=20)))
+    code, log, data = faulty_run(path, tmp_path, "--checkpoint-every", "40", t_end=6.0)
+    assert code in (0, 1), log
+    assert log.count("restarting it") == 5, log
+    assert "Traceback" not in log
+    topo = with_overrides(load(path), t_end=6.0)
+    graph = topo.graph
+    for a in topo.agents:
+        linked = {j for j, _ in graph.in_neighbours(a.id)} | set(graph.out_neighbours(a.id))
+        assert data["agents"][a.id]["peers_at_start"] == len(linked) + 1, a.id
+    assert any(data["agents"][a]["resumed_from"] for a in ("1", "2", "3", "4")), log
+    assert_bit_identical(topo, data, tmp_path / "r.rrd")
 
 
 @pytest.mark.process

@@ -110,6 +110,7 @@ class Agent:
         self._next_beat = 0.0
         self.caught_up_wall: float | None = None   # when a resumed agent was back in step
         self.lockstep_cpu = 0.0          # CPU time of the lockstep thread (s)
+        self.peers_at_start: int | None = None
         self.pacer = Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
@@ -207,6 +208,9 @@ class Agent:
             raise StartTimeout(f"agent {self.id}: after {self.opts.start_timeout:g} s still "
                                f"missing: {', '.join(missing)} (run {self.opts.run_id}, "
                                f"connect {list(self.net.connect) or 'from config'})")
+        # The Zenoh peers linked to us once everyone we need is there (the full mesh: every
+        # process; the sparse mesh above MESH_LIMIT: our graph neighbours and the observer).
+        self.peers_at_start = len(self.session.info.peers_zid())
 
     def _publish_batches(self) -> None:
         for batch in self.node.take_batches():
@@ -468,6 +472,7 @@ class Agent:
              resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
              pace_reanchored=self.pacer.reanchored if self.pacer else None,
              run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
+             peers_at_start=self.peers_at_start,
              cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return EXIT_OK if released else EXIT_END_TIMEOUT

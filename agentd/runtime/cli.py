@@ -119,6 +119,8 @@ def _parser() -> argparse.ArgumentParser:
                            help="discover other hosts by multicast scouting (opt-in, LAN)")
             z.add_argument("--zenoh-mode", choices=["peer", "client", "router"],
                            default="peer", help=argparse.SUPPRESS)
+            z.add_argument("--zenoh-gossip", choices=["on", "off"], default="on",
+                           help=argparse.SUPPRESS)
 
     def child(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--run-id", required=True)

@@ -8,10 +8,13 @@ stops all of them when one fails or on Ctrl-C, and prints the summary. Children 
 lines on stdout; their stderr is shown prefixed.
 
 Single machine (default): children are peers that find each other through the hub by
-gossip and exchange directly; above MESH_LIMIT processes they are clients of the hub
-router instead. LAN (any of --listen, --connect, --multicast, --zenoh-config):
-the hub is a Zenoh router that also listens/connects/scouts as asked, and the children are
-Zenoh clients of their local hub, so hosts are joined by hub-to-hub links only.
+gossip and exchange directly. Above MESH_LIMIT processes a full mesh costs too much (63
+links per agent at N = 64), so the peers link along the graph's edges only (each agent to
+its neighbours, the observer to every agent), without gossip; with loopback TCP links they
+are clients of the hub router instead. LAN (any of --listen, --connect, --multicast,
+--zenoh-config): the hub is a Zenoh router that also listens/connects/scouts as asked,
+and the children are Zenoh clients of their local hub, so hosts are joined by hub-to-hub
+links only.
 """
 
 from __future__ import annotations
@@ -42,6 +45,7 @@ from agentd.runtime.placement import (
     child_environment,
     resolve,
     runtime_environment,
+    sparse_links,
 )
 from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -122,11 +126,26 @@ class Launcher:
 
     def _command(self, role: str, *extra: str, link: str) -> list[str]:
         """A child's command line; `link` names its own Unix socket (peer mesh only)."""
-        own = (["--listen", f"unixsock-stream/{self._private_dir}/{link}.sock"]
+        own = (["--listen", self._socket(link)]
                if self._private_dir and self.child_net.mode == "peer" else [])
+        if own and not self.child_net.gossip:            # the sparse mesh
+            for peer in self._sparse_links(link):
+                own += ["--connect", self._socket(peer)]
         return [sys.executable, "-m", "agentd", role, self.topo.path,
                 "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
                 *self.opts.child_args, *self.child_net.to_args(), *own, *extra]
+
+    def _socket(self, link: str) -> str:
+        return f"unixsock-stream/{self._private_dir}/{link}.sock"
+
+    def _sparse_links(self, link: str) -> list[str]:
+        """The sockets a child of the sparse mesh connects to: the observer ("obs") to every
+        agent, agent k ("a<k>") to its graph neighbours started before it."""
+        local = self._local_agents()
+        if link == "obs":
+            return [f"a{k}" for k in range(len(local))]
+        edges = ((e.source, e.listener) for e in self.topo.graph.edges)
+        return [f"a{j}" for j in sparse_links(local, edges)[int(link[1:])]]
 
     async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process | ForkedProcess:
         index = next((k for k, c in enumerate(self.children) if c.command == cmd),
@@ -361,15 +380,20 @@ class Launcher:
         sockets in a directory only this user can enter (mkdtemp: 0700), so no other local
         user can join the run (loopback TCP with `local_links = "tcp"`). Secure mode: the
         hub is a router speaking mutual TLS to other hosts under its access control. On a
-        LAN, in secure mode or above MESH_LIMIT processes the children are clients of the
-        hub as a router; otherwise they are peers that meet at the hub and link directly,
-        each listening on its own socket."""
+        LAN or in secure mode the children are clients of the hub as a router. Otherwise
+        they are peers, each listening on its own socket: up to MESH_LIMIT processes they
+        meet at the hub and link to each other by gossip; above it, on Unix sockets, they
+        link along the graph's edges only (`_sparse_links`; the hub has no link); above it
+        on loopback TCP, whose ports are not known in advance, they are the hub's clients."""
         if self.net.tls or self.opts.local_links == "unix":
             self._private_dir = private_dir()
             local = f"unixsock-stream/{self._private_dir}/hub.sock"
         else:
             local = free_loopback_endpoint()
-        if self.net.tls or self.net.is_lan or self._process_count() > MESH_LIMIT:
+        sparse = self._process_count() > MESH_LIMIT
+        if sparse and self._private_dir and not (self.net.tls or self.net.is_lan):
+            return NetworkOptions(listen=(local,), gossip=False), NetworkOptions(gossip=False)
+        if self.net.tls or self.net.is_lan or sparse:
             return (replace(self.net, mode="router", gossip=False, extra_listen=(local,)),
                     NetworkOptions(connect=(local,), mode="client"))
         return (NetworkOptions(listen=(local,)),

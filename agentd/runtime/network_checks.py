@@ -29,7 +29,8 @@ def network(args: argparse.Namespace, launch: bool = False) -> NetworkOptions:
     if args.zenoh_config and not Path(args.zenoh_config).is_file():
         raise InputError(f"{args.zenoh_config}: --zenoh-config: file not found")
     net = NetworkOptions(tuple(args.connect), tuple(args.listen), args.zenoh_config,
-                         multicast=args.multicast, mode=args.zenoh_mode)
+                         multicast=args.multicast, mode=args.zenoh_mode,
+                         gossip=args.zenoh_gossip != "off")
     try:
         build(net)
     except ZenohConfigError as exc:

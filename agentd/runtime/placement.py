@@ -1,5 +1,6 @@
 """Where the launcher's children run on this machine: how they link (a peer mesh up to
-MESH_LIMIT processes, clients of the hub above) and on which CPUs (`launch --placement`).
+MESH_LIMIT processes, above it a sparse mesh along the graph's edges, `sparse_links`) and
+on which CPUs (`launch --placement`).
 
 - `split`: every agent's lockstep thread on one half of the CPUs, every other thread of
   every child (Zenoh's runtime threads, the asyncio control plane, the observer) on the
@@ -30,11 +31,15 @@ runs failed; 0 of 3 with Zenoh's default threads). Robustness first.
 from __future__ import annotations
 
 import os
+from collections.abc import Iterable, Sequence
 
-# Above this many local processes the children are clients of the hub (a Zenoh router)
-# instead of a full mesh of peers (n - 1 links each). Measured on 2 cores (ring with chords,
-# exact): at 32 agents the hub gives 1.6x the lockstep rate with 30 % less CPU and 39
-# instead of 47 MB per process; at 16 both are alike; at 4 the mesh is 2x faster.
+# Above this many local processes the children no longer form a full mesh of peers (n - 1
+# links each). Measured on 2 cores (ring with chords, exact): at 32 agents clients of the
+# hub (a Zenoh router) gave 1.6x the lockstep rate with 30 % less CPU and 39 instead of 47
+# MB per process; at 16 both are alike; at 4 the mesh is 2x faster. Since 2026-12-19 the
+# sparse mesh (`sparse_links`) replaces the hub there: one hop per message instead of two,
+# and no router process on the path. Ring of 64, 1200 steps: run time 19.3-24.6 s against
+# 29.2-30.0 s through the hub; with chords 49.2 s against 74.5 s (BENCHMARKS.md, tenth pass).
 MESH_LIMIT = 16
 PLACEMENTS = ("auto", "split", "spread", "none")
 # Under split with at most this many agents per lockstep CPU, the agents' stage publishers
@@ -148,3 +153,18 @@ def _text(cpus: list[int]) -> str:
 
 def _cpus() -> list[int]:
     return sorted(os.sched_getaffinity(0))
+
+
+def sparse_links(ids: Sequence[str], edges: Iterable[tuple[str, str]]) -> list[list[int]]:
+    """The sparse mesh: for the agent started k-th (`ids` in start order), the indices of
+    the agents it connects to, each graph neighbour (sender or listener, `edges` as
+    (source, listener)) started before it. Every edge is then one link, made by its later
+    end, and only agents that exchange values are linked: no gossip, no router between
+    them (the observer links to every agent)."""
+    index = {a: k for k, a in enumerate(ids)}
+    linked: list[set[int]] = [set() for _ in ids]
+    for source, listener in edges:
+        if source in index and listener in index and source != listener:
+            early, late = sorted((index[source], index[listener]))
+            linked[late].add(early)
+    return [sorted(s) for s in linked]

@@ -56,6 +56,8 @@ class NetworkOptions:
             args += ["--multicast"]
         if self.mode != "peer":
             args += ["--zenoh-mode", self.mode]
+        if not self.gossip:
+            args += ["--zenoh-gossip", "off"]
         return args
 
 
