@@ -39,6 +39,20 @@ def test_the_floor_on_a_topology_listens_to_every_in_neighbour():
     assert floor.ring(4, 200)["received"] == 200 * 4
 
 
+def test_the_floor_as_a_sparse_mesh_links_only_along_the_graph():
+    sys.path.insert(0, str(ROOT / "tools"))
+    try:
+        import floor
+    finally:
+        sys.path.pop(0)
+    paper = ROOT / "topologies" / "psillakis-first-order.toml"
+    opts = floor.parser().parse_args(["--graph", str(paper), "--sparse"])
+    result = floor.ring(4, 200, opts=opts)
+    assert result["sparse"] and result["received"] == 200 * 5
+    with pytest.raises(SystemExit):          # one way of linking at a time
+        floor.parser().parse_args(["--sparse", "--hub-routed"])
+
+
 def test_a_floor_ring_that_does_not_finish_is_reported_not_waited_for():
     sys.path.insert(0, str(ROOT / "tools"))
     try:

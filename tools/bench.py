@@ -59,8 +59,8 @@ def repeat(reps: int, fn: Callable[[], dict]) -> list[dict]:
 
 def floor(n: int, rounds: int, *levers: str) -> dict:
     """The floor with agentd's process configuration at this N (a peer mesh with the split
-    placement up to MESH_LIMIT, clients of one router above), or with `levers` changed."""
-    routed = ["--hub-routed"] if n > MESH_LIMIT else []
+    placement up to MESH_LIMIT, the sparse mesh above), or with `levers` changed."""
+    routed = ["--sparse"] if n > MESH_LIMIT and "--hub-routed" not in levers else []
     try:
         out = subprocess.run([sys.executable, str(FLOOR), "--agents", str(n), "--rounds",
                               str(rounds), "--timeout", "240", *routed, *levers],
@@ -359,6 +359,10 @@ def main() -> None:
 
     log("floor")
     results["floor"] = {n: [floor(n, rounds_for[n]) for _ in range(reps)] for n in sizes}
+    if max(sizes) > MESH_LIMIT:     # what the sparse mesh took off the floor
+        top = max(sizes)
+        results["floor_hub_routed"] = {top: [floor(top, rounds_for[top], "--hub-routed")
+                                             for _ in range(reps)]}
     log("floor per process configuration (N = 4)")
     results["levers"] = levers(reps, 2000 if a.quick else 6000)
     log("mathematics per agent-stage")
@@ -583,6 +587,15 @@ def write_markdown(r: dict, path: Path) -> None:
         lines.append(f"| {n} | {reps[0]['rounds']} | {fmt(rate)} | "
                      f"{fmt(stats([x['cpu_us_per_agent_stage'] for x in reps]))} | "
                      f"{fmt(stats([x['rss_mb'] for x in reps]))} |")
+    for n, reps in r.get("floor_hub_routed", {}).items():
+        ok = [x for x in reps if "failed" not in x]
+        if ok:
+            lines += ["", f"Above MESH_LIMIT the members form agentd's sparse mesh (a link "
+                      f"per edge, no router). Through one router instead (clients of a hub, "
+                      f"agentd's layout there until 2026-12-19), N = {n}: "
+                      f"{fmt(stats([x['agent_stages_per_s'] for x in ok]))} agent-stages/s "
+                      f"at {fmt(stats([x['cpu_us_per_agent_stage'] for x in ok]))} us CPU "
+                      f"per agent-stage."]
 
     graph_rate = {}
     if r.get("floor_on_graph"):

@@ -4,7 +4,7 @@ lockstep (no mathematics, no recording), with agentd's session settings and code
     python tools/floor.py --agents 4 --rounds 20000
         [--recv fifo|ring|ring-poll|queue|asyncio|direct] [--express | --no-express]
         [--lowlatency] [--runtime RON|one-worker|zenoh] [--placement auto|split|spread|none]
-        [--links unix|tcp] [--hub-routed] [--graph TOPOLOGY.toml]
+        [--links unix|tcp] [--hub-routed | --sparse] [--graph TOPOLOGY.toml]
 
 Process i listens to process i-1 only (or, with `--graph`, to its agent's in-neighbours in a
 topology file: agentd's subscriptions without agentd). In every round each process
@@ -24,7 +24,10 @@ by default agentd's, placement.HANDOVER_RUNTIME),
 CPU placement (`--placement`, as agentd's: by default `split` up to MESH_LIMIT members, the
 rounds' thread on one half of the CPUs and Zenoh's threads on the other; `spread`: one CPU
 per member; `none`), loopback TCP links instead of Unix sockets
-(`--links tcp`; agentd's local links are Unix sockets).
+(`--links tcp`; agentd's local links are Unix sockets), and how the members link: a peer
+mesh that meets at a hub by gossip (default; agentd up to MESH_LIMIT), `--sparse` (a link
+per edge of the graph, no gossip, no hub: agentd above MESH_LIMIT) or `--hub-routed`
+(clients of one router).
 """
 
 from __future__ import annotations
@@ -57,16 +60,21 @@ from agentd.runtime.placement import (
     pin_self,
     resolve,
     runtime_environment,
+    sparse_links,
 )
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 
-def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 60.0) -> None:
+def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 60.0,
+                     only: set[int] | None = None) -> None:
+    """Until every member's ready token is seen (`only`: these members', the sparse mesh's
+    neighbours: a peer there sees no others)."""
     tokens = session.liveliness().declare_subscriber(
         f"floor/{run}/ready/*", zenoh.handlers.FifoChannel(1024), history=True)
     seen: set[str] = set()
+    want = {f"floor/{run}/ready/{k}" for k in (range(n) if only is None else only)}
     deadline = time.monotonic() + timeout
-    while len(seen) < n:
+    while not want <= seen:
         sample = tokens.try_recv()
         if sample is None:
             if time.monotonic() > deadline:
@@ -80,11 +88,19 @@ def wait_for_members(session: zenoh.Session, run: str, n: int, timeout: float = 
 def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
            opts: argparse.Namespace) -> dict:
     pin_self()                 # agentd's placement, from the environment ring() set
-    listen = (f"unixsock-stream/{opts.unix_dir}/m{i}.sock",) \
-        if opts.unix_dir and not opts.hub_routed else ()
-    session = open_session(NetworkOptions(connect=(connect,), listen=listen,
-                                          mode="client" if opts.hub_routed else "peer",
-                                          tuning=tuning(opts)))
+    socket = f"unixsock-stream/{opts.unix_dir}/m{{}}.sock"
+    listen = (socket.format(i),) if opts.unix_dir and not opts.hub_routed else ()
+    ids, edges = graph_edges(n, opts.graph)
+    neighbours = None
+    if opts.sparse:            # agentd above MESH_LIMIT: a link per edge, no hub, no gossip
+        linked = sparse_links(ids, edges)
+        net = NetworkOptions(connect=tuple(socket.format(j) for j in linked[i]),
+                             listen=listen, gossip=False, tuning=tuning(opts))
+        neighbours = {k for k, before in enumerate(linked) if i in before} | set(linked[i])
+    else:
+        net = NetworkOptions(connect=(connect,), listen=listen, tuning=tuning(opts),
+                             mode="client" if opts.hub_routed else "peer")
+    session = open_session(net)
     me, senders = in_neighbours(i, n, opts.graph)
     pub = session.declare_publisher(f"floor/{run}/{me}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
@@ -133,7 +149,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
                     pub.put(wire.encode_stage(me, direct["next"], 0, 1.0, 0.0))
 
     token = session.liveliness().declare_token(f"floor/{run}/ready/{i}")
-    wait_for_members(session, run, n)
+    wait_for_members(session, run, n, only=neighbours)
 
     received = [0]              # records decoded by the blocking receivers
 
@@ -194,6 +210,16 @@ def in_neighbours(i: int, n: int, graph: str | None) -> tuple[str, list[str]]:
     return me, [j for j, _ in topo.graph.in_neighbours(me)]
 
 
+def graph_edges(n: int, graph: str | None) -> tuple[list[str], list[tuple[str, str]]]:
+    """The members' names in order and the (sender, listener) pairs: the ring, or the
+    topology file's edges."""
+    if graph is None:
+        return [str(k) for k in range(n)], [(str((k - 1) % n), str(k)) for k in range(n)]
+    from agentd.formats.topology import load
+    topo = load(graph)
+    return [a.id for a in topo.agents], [(e.source, e.listener) for e in topo.graph.edges]
+
+
 # Zenoh's low-latency transport (it needs QoS off), as NetworkOptions.tuning.
 LOWLATENCY = json.dumps({"transport/unicast/lowlatency": True,
                          "transport/unicast/qos/enabled": False})
@@ -231,6 +257,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
              *(["--lowlatency"] if opts.lowlatency else []),
              *(["--unix-dir", private] if private else []),
              *(["--hub-routed"] if opts.hub_routed else []),
+             *(["--sparse"] if opts.sparse else []),
              *(["--graph", opts.graph] if opts.graph else [])]
     env = {**os.environ, **runtime_environment()}          # agentd's, as its launcher sets it
     if opts.runtime == "zenoh":
@@ -256,7 +283,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
             "runtime": opts.runtime or "agentd", "placement": opts.placement,
-            "links": opts.links, "hub_routed": opts.hub_routed,
+            "links": opts.links, "hub_routed": opts.hub_routed, "sparse": opts.sparse,
             "graph": opts.graph, "agents": n, "rounds": rounds, "wall_s": wall,
             "received": sum(r["received"] for r in results),
             "agent_stages_per_s": n * rounds / wall,
@@ -293,8 +320,13 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--lowlatency", action="store_true")
     p.add_argument("--runtime", help="ZENOH_RUNTIME for the members (RON; 'one-worker'; "
                    "'zenoh': Zenoh's own threads; without: agentd's, placement.py)")
-    p.add_argument("--hub-routed", action="store_true",
-                   help="members are clients of one router (agentd above MESH_LIMIT)")
+    links = p.add_mutually_exclusive_group()
+    links.add_argument("--hub-routed", action="store_true",
+                       help="members are clients of one router (agentd above MESH_LIMIT "
+                            "until 2026-12-19, and with --local-links tcp)")
+    links.add_argument("--sparse", action="store_true",
+                       help="members are peers linked along the graph's edges only, no "
+                            "gossip (agentd above MESH_LIMIT with Unix sockets)")
     p.add_argument("--placement", choices=PLACEMENTS, default="auto",
                    help="CPU placement of the members' threads, as agentd's --placement "
                         "(default auto: split up to MESH_LIMIT members, none above)")
@@ -312,7 +344,10 @@ def parser() -> argparse.ArgumentParser:
 
 
 def main() -> None:
-    a = parser().parse_args()
+    p = parser()
+    a = p.parse_args()
+    if a.sparse and a.links != "unix":
+        p.error("--sparse links the members by their Unix sockets: not with --links tcp")
     if a.member is not None:
         print(json.dumps(member(a.run, a.member, a.agents, a.rounds, a.connect, a.recv, a)))
     else:
