@@ -222,8 +222,11 @@ def recovery(path: Path, t_end: str, kill_at: int, coupling: str = "exact") -> d
                 killed = time.time()
                 os.kill(victim, signal.SIGKILL)
         proc.wait(timeout=600)
-        data = json.loads(out.read_text())
-    agent = data["agents"]["2"]
+        data = json.loads(out.read_text()) if out.exists() else {}
+    agent = data.get("agents", {}).get("2")
+    if killed is None or agent is None or agent.get("caught_up_wall") is None:
+        return {"failed": f"the run ended before step {kill_at} was reported"
+                if killed is None else f"agent 2 not back in lockstep ({data.get('status')})"}
     return {"recovery_s": agent["caught_up_wall"] - killed, "resumed_from": agent["resumed_from"],
             "by_nudge": agent["recovered_by_nudge"], "recovered": agent["recovered"],
             "wall_s": time.perf_counter() - t0, "status": data["status"]}
@@ -455,7 +458,10 @@ def main() -> None:
                 "checkpoints": [{"every": k, "reps": repeat(reps, lambda k=k: launch(
                     PAPER[1], "--t-end", "100", "--checkpoint-every", str(k)))}
                     for k in (0, 100, 500)],
-                "recovery": {c: repeat(reps, lambda c=c: recovery(PAPER[1], "100", 4000, c))
+                # t_end 300 s: under hold 10 000 steps take ~2 s, too few of the launcher's
+                # one-second progress lines to kill at step 4000 (the harness of 2026-12-19)
+                "recovery_t_end": 300.0,
+                "recovery": {c: repeat(reps, lambda c=c: recovery(PAPER[1], "300", 4000, c))
                              for c in ("exact", "hold")},
             }
 
@@ -705,9 +711,14 @@ def write_markdown(r: dict, path: Path) -> None:
         if isinstance(runs, list):                   # a JSON from before the hold row
             runs = {"exact": runs}
 
+        failed = [f"{c}: {x['failed']}" for c in runs for x in runs[c] if "failed" in x]
+        runs = {c: [x for x in xs if "failed" not in x] for c, xs in runs.items()}
+        runs = {c: xs for c, xs in runs.items() if xs}
+
         def row(label: str, cell) -> str:
             return f"| {label} | " + " | ".join(cell(runs[c]) for c in runs) + " |"
-        lines += ["", "| kill -9 of agent 2 at step 4000, --restart on-failure | "
+        lines += ["", f"| kill -9 of agent 2 at step 4000 (t_end = "
+                  f"{rs.get('recovery_t_end', rs['t_end']):g} s), --restart on-failure | "
                   + " | ".join(f"{c} coupling" for c in runs) + " |",
                   "|---" * (len(runs) + 1) + "|",
                   row("recovery: kill to back in lockstep, s (median [min, max])",
@@ -718,6 +729,7 @@ def write_markdown(r: dict, path: Path) -> None:
                       lambda xs: ", ".join(f"{x.get('recovered', '?')} / "
                                            f"{x.get('by_nudge', '?')}" for x in xs)),
                   row("run status", lambda xs: ", ".join(x["status"] for x in xs))]
+        lines += [f"\nFailed repetition ({f})." for f in failed]
 
     if "secure" in r:
         sec = r["secure"]
