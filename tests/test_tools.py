@@ -1,5 +1,6 @@
 """The benchmark tools run (their figures are for BENCHMARKS.md, not checked here)."""
 
+import importlib
 import json
 import subprocess
 import sys
@@ -12,23 +13,24 @@ from conftest import ROOT
 pytestmark = pytest.mark.process
 
 
-def test_floor_ring_exchanges_in_lockstep():
+def _tool(name: str):
+    """A module of tools/ (not a package), imported by name."""
     sys.path.insert(0, str(ROOT / "tools"))
     try:
-        import floor
+        return importlib.import_module(name)
     finally:
         sys.path.pop(0)
+
+
+def test_floor_ring_exchanges_in_lockstep():
+    floor = _tool("floor")
     result = floor.ring(3, 300)
     assert result["agents"] == 3 and result["rounds"] == 300
     assert result["agent_stages_per_s"] > 0 and result["cpu_us_per_agent_stage"] > 0
 
 
 def test_the_floor_on_a_topology_listens_to_every_in_neighbour():
-    sys.path.insert(0, str(ROOT / "tools"))
-    try:
-        import floor
-    finally:
-        sys.path.pop(0)
+    floor = _tool("floor")
     paper = ROOT / "topologies" / "psillakis-first-order.toml"
     opts = floor.parser().parse_args(["--graph", str(paper)])
     result = floor.ring(99, 200, opts=opts)        # the file's 4 agents, not 99
@@ -40,11 +42,7 @@ def test_the_floor_on_a_topology_listens_to_every_in_neighbour():
 
 
 def test_the_floor_as_a_sparse_mesh_links_only_along_the_graph():
-    sys.path.insert(0, str(ROOT / "tools"))
-    try:
-        import floor
-    finally:
-        sys.path.pop(0)
+    floor = _tool("floor")
     paper = ROOT / "topologies" / "psillakis-first-order.toml"
     opts = floor.parser().parse_args(["--graph", str(paper), "--sparse"])
     result = floor.ring(4, 200, opts=opts)
@@ -54,11 +52,7 @@ def test_the_floor_as_a_sparse_mesh_links_only_along_the_graph():
 
 
 def test_a_floor_ring_that_does_not_finish_is_reported_not_waited_for():
-    sys.path.insert(0, str(ROOT / "tools"))
-    try:
-        import floor
-    finally:
-        sys.path.pop(0)
+    floor = _tool("floor")
     opts = floor.parser().parse_args(["--timeout", "0.01"])
     t0 = time.monotonic()
     with pytest.raises(SystemExit, match="did not finish in time"):
