@@ -101,6 +101,11 @@ def test_all_problems_are_reported_at_once(write_topology):
     with pytest.raises(TopologyError) as exc:
         load(write_topology(data))
     assert len(exc.value.problems) == 2
+    data["name"] = 1                               # checked with the rest, not after it
+    with pytest.raises(TopologyError) as exc:
+        load(write_topology(data))
+    assert len(exc.value.problems) == 3
+    assert any("name: must be" in p for p in exc.value.problems), exc.value.problems
 
 
 def test_second_order_requires_lambda(write_topology, capsys):

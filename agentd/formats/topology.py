@@ -204,6 +204,9 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
 
     ids = tuple(a.id for a in agents)
     edges = _edges(c, data.get("edges"), seen)
+    name = data.get("name", Path(path).stem)
+    if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= MAX_NAME:
+        c.fail("file", "name", f"must be 1-{MAX_NAME} printable characters")
     if c.problems or settings is None:
         raise TopologyError(c.problems)
     graph = Graph(ids, tuple(edges))
@@ -211,10 +214,6 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     if missing:
         pairs = ", ".join(f"{a} -> {b}" for a, b in missing[:6])
         c.fail("edges", "graph", f"not strongly connected (Assumption 2): no path {pairs}")
-        raise TopologyError(c.problems)
-    name = data.get("name", Path(path).stem)
-    if not isinstance(name, str) or not name.isprintable() or not 0 < len(name) <= MAX_NAME:
-        c.fail("file", "name", f"must be 1-{MAX_NAME} printable characters")
         raise TopologyError(c.problems)
     hosts = _hosts(c, data.get("hosts"), ids)
     if c.problems:
