@@ -144,12 +144,16 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
 
 @pytest.mark.slow
 def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_path):
-    """Paper case 1; the observer is stopped for 20 s (twice the lease) mid-run, then
-    continued: it reconnects, asks for every batch it lacks, and the run exits 0."""
-    topo = load(FIRST)
+    """Paper case 1 to t = 100 s (consensus is reached by then), paced to last 12 s or
+    more on any machine; the observer is stopped for 20 s (twice the lease) 3 s after it
+    starts, mid-run, then continued: it reconnects, asks for every batch it lacks, and the
+    run exits 0. (The full 200 s unpaced took 97 s on a slow VM; a fast machine could finish
+    before the pause.)"""
+    topo = with_overrides(load(FIRST), t_end=100.0)
     rec = tmp_path / "paused.rrd"
     out = tmp_path / "r.json"
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
+                             "--t-end", "100", "--pace", repr(100 / 12),
                              "--record", str(rec), "--json", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     observer = None

@@ -202,6 +202,9 @@ def all_running_s(agents) -> float:
     return max(a["run_s"] for a in agents)
 
 
+RECOVERY_T_END = 300.0     # the restart row's run (see its use)
+
+
 def recovery(path: Path, t_end: str, kill_at: int, coupling: str = "exact") -> dict:
     """kill -9 of agent 2 at step `kill_at` under --restart on-failure: seconds from the kill
     until the restarted agent is back in lockstep (its catch-up from the neighbours' windows
@@ -342,7 +345,8 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     p.add_argument("--full", action="store_true")
     p.add_argument("--out-dir", help="where to write bench.md and bench.json "
-                   "(default: a new temporary directory)")
+                   "(default: a new temporary directory); while it runs, bench.partial.json "
+                   "there holds the sections done so far")
     p.add_argument("--json", help="also write the JSON results to this path")
     p.add_argument("--update-benchmarks-md", action="store_true",
                    help="rewrite the committed BENCHMARKS.md tables with this run's figures")
@@ -356,24 +360,31 @@ def main() -> None:
     results: dict = {"machine": {"python": platform.python_version(),
                                  "cpus": _cpus(), "platform": platform.platform()},
                      "quick": a.quick, "reps": reps}
+    partial = out_dir / "bench.partial.json"
+
+    def section(title: str) -> None:
+        """Keep what is measured so far (a harness cut off loses one section at most)."""
+        partial.write_text(json.dumps(results, indent=1, default=str))
+        log(title)
+
     sizes = [4, 16] if a.quick else [4, 16, 64]
     steps_for = {4: 500 if a.quick else 1500, 16: 100 if a.quick else 200, 64: 300}
     rounds_for = {n: 4 * steps_for[n] for n in sizes}
 
-    log("floor")
+    section("floor")
     results["floor"] = {n: [floor(n, rounds_for[n]) for _ in range(reps)] for n in sizes}
     if max(sizes) > MESH_LIMIT:     # what the sparse mesh took off the floor
         top = max(sizes)
         results["floor_hub_routed"] = {top: [floor(top, rounds_for[top], "--hub-routed")
                                              for _ in range(reps)]}
-    log("floor per process configuration (N = 4)")
+    section("floor per process configuration (N = 4)")
     results["levers"] = levers(reps, 2000 if a.quick else 6000)
-    log("mathematics per agent-stage")
+    section("mathematics per agent-stage")
     results["mathematics"] = mathematics(reps)
 
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
-        log("agentd lockstep")
+        section("agentd lockstep")
         configs = []
         for order in (1, 2):
             for coupling in ("exact", "hold"):
@@ -402,11 +413,11 @@ def main() -> None:
                          "reps": repeat(reps, lambda p=path, e=extra: launch(p, *e))})
         results["lockstep"] = runs
 
-        log("floor and agentd in pairs (N = 4, paper case 1, exact)")
+        section("floor and agentd in pairs (N = 4, paper case 1, exact)")
         results["paired"] = {"agents": 4, "pairs": paired(
             max(reps, 2) * 2, 4, rounds_for[4], PAPER[1], "--t-end", str(steps_for[4] * 0.01))}
 
-        log("floor on agentd's graphs")
+        section("floor on agentd's graphs")
         graphs = {(shape, n): path for shape, n, order, coupling, path in configs
                   if order == 1 and coupling == "exact"}
         results["floor_on_graph"] = [
@@ -414,7 +425,7 @@ def main() -> None:
                 n, rounds_for[n], "--graph", str(p)))}
             for (shape, n), path in graphs.items()]
 
-        log("observer")
+        section("observer")
         n_obs = 16
         obs_path = write_topology(tmp, ring_with_chords(n_obs, t_end=(300 if not a.quick
                                                                       else 100) * 0.01))
@@ -423,7 +434,7 @@ def main() -> None:
             "without": repeat(reps, lambda: launch(obs_path)),
             "with": repeat(reps, lambda: observer_run(obs_path, tmp))}
 
-        log("centralised")
+        section("centralised")
         cen = []
         paper = with_overrides(load(PAPER[1]), t_end=20.0)
         cen.append({"solver": "reference", "agents": 4,
@@ -437,7 +448,7 @@ def main() -> None:
                         "reps": repeat(reps, lambda t=topo: centralised(t, vectorised))})
         results["centralised"] = cen
 
-        log("hold vs exact at t_end (reference solver, bit-identical to a distributed run)")
+        section("hold vs exact at t_end (reference solver, bit-identical to a distributed run)")
         results["hold_deviation"] = []
         for order in () if a.quick else (1, 2):
             finals = {c: reference.simulate(with_overrides(load(PAPER[order]), coupling=c))
@@ -452,7 +463,7 @@ def main() -> None:
                                               for i in finals["exact"])})
 
         if not a.quick:
-            log("checkpoints and restart (paper case 1, t_end = 100 s)")
+            section("checkpoints and restart (paper case 1, t_end = 100 s)")
             results["restart"] = {
                 "t_end": 100.0,
                 "checkpoints": [{"every": k, "reps": repeat(reps, lambda k=k: launch(
@@ -460,23 +471,23 @@ def main() -> None:
                     for k in (0, 100, 500)],
                 # t_end 300 s: under hold 10 000 steps take ~2 s, too few of the launcher's
                 # one-second progress lines to kill at step 4000 (the harness of 2026-12-19)
-                "recovery_t_end": 300.0,
-                "recovery": {c: repeat(reps, lambda c=c: recovery(PAPER[1], "300", 4000, c))
-                             for c in ("exact", "hold")},
+                "recovery_t_end": RECOVERY_T_END,
+                "recovery": {c: repeat(reps, lambda c=c: recovery(
+                    PAPER[1], repr(RECOVERY_T_END), 4000, c)) for c in ("exact", "hold")},
             }
 
-        log("local links: Unix sockets vs loopback TCP (paper case 1)")
+        section("local links: Unix sockets vs loopback TCP (paper case 1)")
         t_links = "5" if a.quick else "15"
         results["local_links"] = {"t_end": float(t_links), **{
             links: repeat(reps, lambda k=links: launch(PAPER[1], "--t-end", t_links,
                                                        "--local-links", k))
             for links in ("unix", "tcp")}}
 
-        log("secure mode: TLS and access control vs plain (paper case 1)")
+        section("secure mode: TLS and access control vs plain (paper case 1)")
         results["secure"] = secure_mode(tmp, reps, "5" if a.quick else "15")
 
         if not a.quick:
-            log("paper cases end to end, recorded")
+            section("paper cases end to end, recorded")
             results["paper"] = []
             for order in (1, 2):
                 rec = tmp / f"paper{order}.rrd"
@@ -497,6 +508,7 @@ def main() -> None:
     if a.update_benchmarks_md:
         write_markdown(results, ROOT / "BENCHMARKS.md")
         written.append(ROOT / "BENCHMARKS.md")
+    partial.unlink(missing_ok=True)
     log(f"done in {results['bench_wall_s']:.0f} s: {', '.join(map(str, written))}")
 
 

@@ -90,7 +90,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     pin_self()                 # agentd's placement, from the environment ring() set
     socket = f"unixsock-stream/{opts.unix_dir}/m{{}}.sock"
     listen = (socket.format(i),) if opts.unix_dir and not opts.hub_routed else ()
-    ids, edges = graph_edges(n, opts.graph)
+    ids, edges = graph_edges(n, opts.graph)   # the topology file is read once per member
     neighbours = None
     if opts.sparse:            # agentd above MESH_LIMIT: a link per edge, no hub, no gossip
         linked = sparse_links(ids, edges)
@@ -101,7 +101,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
         net = NetworkOptions(connect=(connect,), listen=listen, tuning=tuning(opts),
                              mode="client" if opts.hub_routed else "peer")
     session = open_session(net)
-    me, senders = in_neighbours(i, n, opts.graph)
+    me, senders = in_neighbours(i, ids, edges)
     pub = session.declare_publisher(f"floor/{run}/{me}", express=opts.express,
                                     congestion_control=zenoh.CongestionControl.BLOCK)
     sender = senders[0]
@@ -199,15 +199,13 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
-def in_neighbours(i: int, n: int, graph: str | None) -> tuple[str, list[str]]:
-    """Member i's name and the members it listens to: i-1 on the ring, or agent i's
-    in-neighbours in the topology file (read with agentd's own parser)."""
-    if graph is None:
-        return str(i), [str((i - 1) % n)]
-    from agentd.formats.topology import load
-    topo = load(graph)
-    me = topo.agents[i].id
-    return me, [j for j, _ in topo.graph.in_neighbours(me)]
+def in_neighbours(i: int, ids: list[str], edges: list[tuple[str, str]]
+                  ) -> tuple[str, list[str]]:
+    """Member i's name and the members it listens to, in the order of `ids` (as
+    agentd's Graph.in_neighbours orders them)."""
+    me = ids[i]
+    order = {name: k for k, name in enumerate(ids)}
+    return me, sorted((s for s, listener in edges if listener == me), key=order.__getitem__)
 
 
 def graph_edges(n: int, graph: str | None) -> tuple[list[str], list[tuple[str, str]]]:
