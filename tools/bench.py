@@ -169,24 +169,32 @@ def launch(path: Path, *args: str) -> dict:
             "final": {i: a["state"] for i, a in data["agents"].items()}}
 
 
-def paired(pairs: int, n: int, rounds: int, path: Path, *args: str) -> list[dict]:
+def paired(pairs: int, n: int, rounds: int, path: Path, *args: str,
+           ring: Path | None = None) -> list[dict]:
     """The floor and agentd back to back, `pairs` times, alternating which goes first
     (ABBA): each pair's ratio compares two runs a few seconds apart, so a VM whose speed
-    drifts between sections (by 2x here) cannot move the verdict. A pair whose floor run
-    failed is kept as {"failed": reason} (counted in the table, not in the ratio)."""
+    drifts between sections (by 2x here) cannot move the verdict. With `ring` (agentd on
+    the floor's own graph, a ring of n) that run joins each pair too: its ratio separates
+    agentd's own cost from the cost of the paper's graph (one more edge). A pair whose
+    floor run failed is kept as {"failed": reason} (counted in the table, not in the
+    ratio)."""
     out: list[dict] = []
+    order = ("floor", "agentd") + (("ring",) if ring else ())
     for k in range(pairs):
-        first_floor = k % 2 == 0
         runs = {}
-        for which in (("floor", "agentd") if first_floor else ("agentd", "floor")):
-            runs[which] = (floor(n, rounds) if which == "floor" else launch(path, *args))
+        for which in (order if k % 2 == 0 else order[::-1]):
+            runs[which] = (floor(n, rounds) if which == "floor" else
+                           launch(path if which == "agentd" else ring, *args))
         if "failed" in runs["floor"]:
             out.append({"failed": runs["floor"]["failed"]})
             continue
-        out.append({"floor": runs["floor"]["agent_stages_per_s"],
-                    "agentd": runs["agentd"]["agent_stages_per_s"],
-                    "ratio": runs["agentd"]["agent_stages_per_s"]
-                    / runs["floor"]["agent_stages_per_s"]})
+        base = runs["floor"]["agent_stages_per_s"]
+        pair = {"floor": base, "agentd": runs["agentd"]["agent_stages_per_s"],
+                "ratio": runs["agentd"]["agent_stages_per_s"] / base}
+        if ring:
+            pair.update(agentd_ring=runs["ring"]["agent_stages_per_s"],
+                        ratio_ring=runs["ring"]["agent_stages_per_s"] / base)
+        out.append(pair)
     return out
 
 
@@ -414,8 +422,11 @@ def main() -> None:
         results["lockstep"] = runs
 
         section("floor and agentd in pairs (N = 4, paper case 1, exact)")
+        ring4 = write_topology(tmp, ring_with_chords(4, chords=0, order=1, seed=4,
+                                                     t_end=steps_for[4] * 0.01))
         results["paired"] = {"agents": 4, "pairs": paired(
-            max(reps, 2) * 2, 4, rounds_for[4], PAPER[1], "--t-end", str(steps_for[4] * 0.01))}
+            max(reps, 2) * 2, 4, rounds_for[4], PAPER[1], "--t-end", str(steps_for[4] * 0.01),
+            ring=ring4)}
 
         section("floor on agentd's graphs")
         graphs = {(shape, n): path for shape, n, order, coupling, path in configs
@@ -665,15 +676,25 @@ def write_markdown(r: dict, path: Path) -> None:
     if pairs:
         lines += ["", "### The N = 4 ratio in back-to-back pairs (paper case 1, exact)", "",
                   "The floor and agentd run one after the other, alternating which goes "
-                  "first; the target uses the median of these ratios.", "",
-                  "| pair | floor agent-stages/s | agentd agent-stages/s | ratio |",
-                  "|---|---|---|---|"]
+                  "first; the target uses the median of these ratios. Each pair also runs "
+                  "agentd on the floor's own graph (a ring of 4, order 1, the same steps): "
+                  "its ratio is agentd's own cost, without the paper graph's extra edge.",
+                  "",
+                  "| pair | floor agent-stages/s | agentd agent-stages/s | ratio | "
+                  "agentd on the ring agent-stages/s | ratio on the ring |",
+                  "|---|---|---|---|---|---|"]
         for k, x in enumerate(pairs, 1):
             if "ratio" not in x:
-                lines.append(f"| {k} | failed: {' '.join(x['failed'])} | | |")
+                lines.append(f"| {k} | failed: {' '.join(x['failed'])} | | | | |")
                 continue
+            ring = (f"{x['agentd_ring']:.3g} | {x['ratio_ring']:.3f}" if "ratio_ring" in x
+                    else " | ")
             lines.append(f"| {k} | {x['floor']:.3g} | {x['agentd']:.3g} | "
-                         f"{x['ratio']:.3f} |")
+                         f"{x['ratio']:.3f} | {ring} |")
+        ring_ratios = [x["ratio_ring"] for x in pairs if "ratio_ring" in x]
+        if ring_ratios:
+            lines += ["", f"Median ratio on the ring: {statistics.median(ring_ratios):.3f} "
+                      f"(paper graph: {_median([x['ratio'] for x in pairs if 'ratio' in x]):.3f})."]
     lines += ["", "### Start-up: launch to the last agent past its start barrier", "",
               "| N | seconds |", "|---|---|"]
     for n in sorted({run["agents"] for run in r["lockstep"]}):
