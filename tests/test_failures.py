@@ -286,13 +286,21 @@ def test_a_state_that_becomes_non_finite_stops_the_run_with_its_name(tmp_path):
     path = tmp_path / "blowup.toml"
     path.write_text(to_toml(data))
     t0 = time.monotonic()
-    result, out = launch(path, tmp_path, timeout=120)
+    result, out = launch(path, tmp_path, timeout=120, cwd=tmp_path)
     assert result.returncode == 3, result.stderr
     assert "agent 3: state became non-finite at step" in result.stderr
     assert "Traceback" not in result.stderr
     assert out["status"] == "failed"
     assert out["reasons"][0].startswith("agent 3: state became non-finite at step")
     assert time.monotonic() - t0 < 30
+    # A failed run keeps its default run directory (what --resume would need)...
+    kept = tmp_path / "runs" / out["run_id"]
+    assert sorted(p.name for p in kept.iterdir()), kept
+    # ... and one that ends leaves none behind (every agent removed its own part).
+    ended, done = launch(FIRST, tmp_path, "--t-end", "1", "--force", cwd=tmp_path)
+    assert ended.returncode == 1, ended.stderr                  # consensus not yet at 1 s
+    assert sorted(p.name for p in (tmp_path / "runs").iterdir()) == [out["run_id"]]
+    assert done["run_id"] != out["run_id"]
 
 
 def test_a_query_flood_neither_stalls_the_run_nor_goes_unanswered(tmp_path):

@@ -7,6 +7,7 @@ Zenoh config prints one message per problem and exits with code 2.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import os
@@ -433,6 +434,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     run_id = _run_id(args.run_id) or launcher.new_run_id()
     if args.keys:
         net = secure_network(args, topo, net, run_id)
+    default_run_dir = args.run_dir is None
     args.run_dir = _run_dir(args, run_id)
     opts = launcher.LaunchOptions(run_id=run_id, record=args.record,
                                   child_args=_child_args(args), agents=agents,
@@ -443,7 +445,12 @@ def cmd_launch(args: argparse.Namespace) -> int:
                                   spawn=args.spawn,
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)
-    return launcher.main(topo, opts, net)
+    try:
+        return launcher.main(topo, opts, net)
+    finally:
+        if default_run_dir:              # runs/<run id>: left only if it holds checkpoints
+            with contextlib.suppress(OSError):
+                os.rmdir(args.run_dir)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
