@@ -190,16 +190,18 @@ def test_export_and_plot_refuse_what_is_not_a_recording(tmp_path):
                     reason="needs Debian's chromium, unshare and root (tools/screenshot.py)")
 def test_the_web_viewer_screenshot_shows_the_recording(recorded, tmp_path):
     """tools/screenshot.py renders a recording in Rerun's web viewer (headless Chromium in a
-    loopback-only namespace): a full-size picture with the agents' colours in it."""
+    loopback-only namespace): a picture of the size asked for with the agents' colours in
+    it. 800 x 500, a quarter of the default: SwiftShader takes 10-17 s per 1600 x 1000 shot
+    on a slow VM (59 s in all against 35 s; each colour then covers 540-580 pixels)."""
     from matplotlib import image
     rec_path, _ = recorded["psillakis-first-order"]
     out = tmp_path / "viewer.png"
     done = subprocess.run([sys.executable, str(ROOT / "tools" / "screenshot.py"), str(rec_path),
-                           "-o", str(out), "--wait", "15"], capture_output=True, text=True,
-                          timeout=300)
+                           "-o", str(out), "--wait", "10", "--width", "800", "--height", "500"],
+                          capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr
     pixels = (image.imread(out)[..., :3] * 255).round().astype(int)
-    assert pixels.shape[:2] == (1000, 1600)
+    assert pixels.shape[:2] == (500, 800)
     colours = {tuple(int(recording.agent_colour(k)[i:i + 2], 16) for i in (1, 3, 5))
                for k in range(4)}
     present = {c for c in colours
