@@ -1,4 +1,5 @@
-"""The benchmark tools run (their figures are for BENCHMARKS.md, not checked here)."""
+"""The benchmark tools run, and the harness's verdicts follow from its figures (the figures
+themselves are for BENCHMARKS.md, not checked here)."""
 
 import importlib
 import json
@@ -119,3 +120,36 @@ def test_lowlatency_loss_counts_what_arrives():
         rows = [json.loads(line) for line in out.stdout.splitlines()]
         assert [(r["size"], r["sent"], r["received"]) for r in rows] == [
             (100, 50, 50), (70000, 50, 50)], rows
+
+
+def test_bench_targets_give_each_verdict_from_the_measured_figures():
+    """tools/bench.py's `targets` list ({name, measured, target, met}) from a results dict
+    shaped as --quick writes it: the N = 4 pair median, the lever ratio, the mathematics."""
+    bench = _tool("bench")
+    config, best = bench.LEVERS[0][0], bench.LEVERS[1][0]
+    results = {
+        "floor": {"4": [{"agent_stages_per_s": 1e4}]},
+        "lockstep": [],
+        "paired": {"pairs": [{"ratio": 0.8}, {"failed": ["floor"]}, {"ratio": 0.6},
+                             {"ratio": 0.75}]},
+        "levers": [{"lever": config, "reps": [{"cpu_us_per_agent_stage": 104.0}]},
+                   {"lever": best, "reps": [{"cpu_us_per_agent_stage": 100.0},
+                                            {"failed": ["timeout"]}]}],
+        "mathematics": {"traced_us": [10.0, 8.0, 8.5], "generated_us": [20.0, 20.0, 20.0],
+                        "closures_us": [30.0, 30.0, 10.0]},
+    }
+    got = {t["name"].split(" (")[0].split(",")[0]: t for t in bench.targets(results)}
+    assert all(set(t) == {"name", "measured", "target", "met"} for t in got.values())
+    pairs = got["exact lockstep / floor"]
+    assert (pairs["measured"], pairs["target"], pairs["met"]) == (0.75, ">= 0.7", True)
+    lever = got["floor CPU per agent-stage: agentd's configuration / the best lever measured"]
+    assert (lever["measured"], lever["met"]) == (1.04, True)
+    maths = got["mathematics per agent-stage"]
+    assert (maths["measured"], maths["target"], maths["met"]) == (8.5, "< 9", True)
+    share = got["mathematics per agent-stage / the closures'"]
+    assert (share["measured"], share["met"]) == (0.3333, True)       # median of 1/3, 0.27, 0.85
+    results["paired"]["pairs"] = [{"ratio": 0.69}]
+    results["mathematics"]["traced_us"] = [9.0, 9.0, 9.0]
+    got = {t["name"]: t["met"] for t in bench.targets(results)}
+    assert [met for name, met in got.items() if "N = 4" in name or "[us]" in name] == [
+        False, False]
