@@ -66,7 +66,8 @@ def test_every_stage_function_is_traced_and_agrees_on_random_inputs():
             weights = [w for _, w in topo.graph.in_neighbours(a.id)]
             fast = build_integrator(a, weights, topo.settings.dt)
             slow = build_integrator(a, weights, topo.settings.dt, traced=False)
-            for fn in (fast._derivative, fast._combine, *fast._stage_inputs[1:]):
+            for fn in (fast._derivative, fast._derivative_k, fast._combine,
+                       *fast._stage_inputs[1:]):
                 assert fn.__code__.co_filename.startswith("<traced ")   # not the fallback
             for _ in range(200):
                 y = [rng.uniform(-5, 5) for _ in fast.y]
@@ -75,6 +76,7 @@ def test_every_stage_function_is_traced_and_agrees_on_random_inputs():
                 d1, s1 = fast._derivative(y, nx, nv)
                 d2, s2 = slow._derivative(y, nx, nv)
                 assert bits(d1) + bits(s1) == bits(d2) + bits(s2)
+                assert bits(fast._derivative_k(y, nx, nv)) == bits(d2)
                 ks = [[rng.uniform(-5, 5) for _ in y] for _ in range(4)]
                 assert bits(fast._combine(y, ks)) == bits(slow._combine(y, ks))
                 for s in (1, 2, 3):
@@ -117,3 +119,47 @@ def test_the_generated_code_has_no_builtins_and_only_agentds_names():
     fn = tape.function("g", ["x"], tape.listing([x * -0.5 - 3, -x, x * np.float64(0.1)]))
     assert bits(fn(0.3)) == bits([0.3 * -0.5 - 3, -0.3, 0.3 * 0.1])
     assert "np" not in fn.__globals__
+
+
+def test_a_domain_error_in_a_raw_helper_gives_the_safe_helpers_nan():
+    """The traced derivative calls math's functions directly; where one raises (log of a
+    negative, sqrt of a negative, exp overflowing), it runs the tape again with the safe
+    helpers, so its floats stay those of the laws as written: nan where they give nan."""
+    for order, phi in ((1, ["log(10 + x)", "sqrt(10 + x) + exp(x)"]),
+                       (2, ["log(10 + x) * v", "sqrt(10 + x) - asin(x / 100)"])):
+        data = random_strongly_connected(4, order=order, degree=2, t_end=1.0, seed=order)
+        for agent in data["agents"]:
+            agent["plant"] = {"b": 1.0, "theta": [0.3, -0.2], "phi": phi}
+        topo = parse(data, limits=Limits())
+        rng = random.Random(order)
+        for a in topo.agents:
+            weights = [w for _, w in topo.graph.in_neighbours(a.id)]
+            fast = build_integrator(a, weights, topo.settings.dt)
+            slow = build_integrator(a, weights, topo.settings.dt, traced=False)
+            called = list(fast._derivative.__globals__.values())
+            assert math.log in called and math.sqrt in called   # math's own, not wrapped
+            fell_back = 0
+            for x in (-20.0, -12.0, 0.0, 2.0, 800.0, -800.0):
+                y = [x, *(rng.uniform(-2, 2) for _ in fast.y[1:])]
+                nx = [rng.uniform(-2, 2) for _ in weights]
+                nv = [rng.uniform(-2, 2) for _ in weights]
+                d1, s1 = fast._derivative(y, nx, nv)
+                d2, s2 = slow._derivative(y, nx, nv)
+                assert [repr(v) for v in (*d1, *s1)] == [repr(v) for v in (*d2, *s2)]
+                assert ([repr(v) for v in fast._derivative_k(y, nx, nv)]
+                        == [repr(v) for v in d2])
+                fell_back += any(math.isnan(v) for v in d1)
+            assert fell_back >= 2                    # the domain errors were hit
+
+
+def test_the_finiteness_check_agrees_with_math_isfinite():
+    from agentd.core.closed_loop import _all_finite, finite_check
+    rng = random.Random(3)
+    odd = [math.inf, -math.inf, math.nan, -0.0, 0.0, 1e308, -1e308, 5e-324]
+    for size in (1, 2, 4, 7):
+        check = finite_check(size)
+        assert check.__code__.co_filename == "<traced finite>"
+        for _ in range(500):
+            y = [rng.choice(odd) if rng.random() < 0.3 else rng.uniform(-1e300, 1e300)
+                 for _ in range(size)]
+            assert check(y) is _all_finite(y) is all(math.isfinite(c) for c in y)

@@ -1,10 +1,12 @@
 import math
+import random
 import struct
 from array import array
 
 import msgpack
 import pytest
 
+from agentd.core.node import StageValue
 from agentd.core.samples import COLUMNS, TelemetryBatch
 from agentd.formats import wire
 
@@ -50,6 +52,30 @@ def test_malformed_stage_messages_raise_wire_error_with_a_fixed_reason(payload, 
     with pytest.raises(wire.WireError) as info:
         wire.decode_stage(payload, "1")
     assert info.value.reason == reason and reason in wire.WIRE_REASONS
+
+
+def test_the_hot_path_decodes_exactly_what_the_full_checks_accept():
+    """decode_stage takes a shortcut for a well-formed record; on any other it runs every
+    check in turn. Both ways, the same value or the same reason, for mutated records."""
+    rng = random.Random(5)
+    good = [stage_record(), stage_record(sender=b"12"), stage_record(step=2**62, stage=3),
+            stage_record(x=-0.0, v=1e308)]
+    for _ in range(3000):
+        payload = bytearray(rng.choice(good + [p for p, _ in BAD_STAGE]))
+        for _ in range(rng.randrange(3)):
+            if payload and rng.random() < 0.7:
+                payload[rng.randrange(len(payload))] = rng.randrange(256)
+            else:
+                payload += bytes([rng.randrange(256)])
+        for sender in ("1", "12", ""):
+            got = []
+            for decode in (wire.decode_stage, wire._checked_stage):
+                try:
+                    got.append(decode(bytes(payload), sender))
+                except wire.WireError as exc:
+                    got.append(exc.reason)
+            assert got[0] == got[1]
+            assert not isinstance(got[0], tuple) or type(got[0]) is StageValue
 
 
 def test_query_parameters_are_bounded():

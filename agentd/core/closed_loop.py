@@ -16,6 +16,7 @@ from collections.abc import Callable, Sequence
 from agentd.core import rk4
 from agentd.core.control import Controller, Signals
 from agentd.core.plant import SimulatedPlant
+from agentd.core.rk4 import STAGES
 from agentd.core.spec import AgentSpec
 from agentd.core.trace import Tape, Untraceable, placeholders, unpacking
 from agentd.core.vector import weighted_disagreement
@@ -51,11 +52,13 @@ class AgentDynamics:
         d_plant = self.plant.derivative(plant_state, signals.u)
         return d_plant + d_ctrl, signals
 
-    def traced(self, state_size: int) -> Callable[..., tuple[list[float], Signals]]:
-        """`derivative` as one straight-line function (agentd.core.trace): the same floats.
-        The controller's and the plant's regressors are recorded inline, each as its own
-        (agentd.core.expr), or called as opaque functions. Raises Untraceable if the laws
-        do not trace."""
+    def traced(self, state_size: int) -> tuple[Callable[..., tuple[list[float], Signals]],
+                                               Callable[..., list[float]]]:
+        """`derivative` as one straight-line function (agentd.core.trace): the same floats;
+        and the same function returning the derivative alone (RK4 stages 1-3, which take
+        no sample, need no Signals). The controller's and the plant's regressors are
+        recorded inline, each as its own (agentd.core.expr), or called as opaque functions.
+        Raises Untraceable if the laws do not trace."""
         tape = Tape()
         y = placeholders(tape, "y", state_size)
         nbr_x = placeholders(tape, "nx", len(self.weights))
@@ -78,8 +81,13 @@ class AgentDynamics:
             tape.lines.append(unpacking(nbr_v, "nbr_v"))
         d, signals = recorded.derivative(y, nbr_x, nbr_v,
                                          cos=lambda k: tape.call(math.cos, k))
-        result = f"{tape.listing(d)}, {tape.bind(Signals)}({tape.listing(signals)[1:-1]})"
-        return tape.function("derivative", ["y", "nbr_x", "nbr_v"], result)
+        # Signals(...) as tuple.__new__(Signals, (...)): the same tuple, without the
+        # namedtuple's Python-level __new__ (half the cost of a Signals per stage).
+        result = (f"{tape.listing(d)}, {tape.bind(tuple.__new__)}({tape.bind(Signals)}, "
+                  f"({tape.listing(signals)[1:-1]},))")
+        params = ["y", "nbr_x", "nbr_v"]
+        return (tape.function("derivative", params, result),
+                tape.function("derivative_k", params, tape.listing(d)))
 
 
 class AgentIntegrator:
@@ -93,20 +101,28 @@ class AgentIntegrator:
         self.stage = 0
         self._k: list[list[float]] = []
         self._input = list(self.y)
-        self._derivative, self._combine, self._stage_inputs = self._stage_functions(traced)
+        (self._derivative, self._derivative_k, self._combine,
+         self._stage_inputs) = self._stage_functions(traced)
+        self._finite = finite_check(len(self.y)) if traced else _all_finite
+        self._measure, self._split = dynamics.plant.measure, dynamics.split
 
-    def _stage_functions(self, traced: bool) -> tuple[Callable, Callable, tuple[Callable, ...]]:
-        """The derivative and the RK4 stage functions, traced into straight-line code for
-        this state size (agentd.core.trace), or the shared functions themselves (if
-        `traced` is False or they do not trace)."""
+    def _stage_functions(self, traced: bool) -> tuple[Callable, Callable, Callable,
+                                                      tuple[Callable, ...]]:
+        """The derivative (with the signals, and alone), the RK4 combine and the stage
+        inputs, traced into straight-line code for this state size (agentd.core.trace), or
+        the shared functions themselves (if `traced` is False or they do not trace)."""
         dyn, dt, size = self.dynamics, self.dt, len(self.y)
-        plain = (dyn.derivative, functools.partial(rk4.combine, dt=dt),
+
+        def derivative_k(y: Sequence[float], nbr_x: Sequence[float],
+                         nbr_v: Sequence[float]) -> list[float]:
+            return dyn.derivative(y, nbr_x, nbr_v)[0]
+        plain = (dyn.derivative, derivative_k, functools.partial(rk4.combine, dt=dt),
                  tuple(functools.partial(rk4.stage_input, stage=s, dt=dt)
                        for s in range(rk4.STAGES)))
         if not traced:
             return plain
         try:
-            derivative = dyn.traced(size)
+            derivative, derivative_k = dyn.traced(size)
             tape = Tape()
             y = placeholders(tape, "y", size)
             ks = [placeholders(tape, f"k{s}_", size) for s in range(rk4.STAGES)]
@@ -114,7 +130,7 @@ class AgentIntegrator:
                                                 for s, k in enumerate(ks))]
             combine = tape.function("combine", ["y", "k"],
                                     tape.listing(rk4.combine(y, ks, dt)))
-            inputs = [plain[2][0]]
+            inputs = [plain[3][0]]
             for s in range(1, rk4.STAGES):
                 tape = Tape()
                 y, k = placeholders(tape, "y", size), placeholders(tape, "k", size)
@@ -123,35 +139,44 @@ class AgentIntegrator:
                                             tape.listing(rk4.stage_input(y, k, s, dt))))
         except (Untraceable, RecursionError):
             return plain
-        return derivative, combine, tuple(inputs)
+        return derivative, derivative_k, combine, tuple(inputs)
 
     def stage_output(self) -> tuple[float, float]:
         """(x, v) at the current stage input; v is 0.0 for first-order agents."""
-        measured = self.dynamics.plant.measure(self._input[:self.dynamics.split])
+        measured = self._measure(self._input[:self._split])
         x, v = measured[0], (measured[1] if len(measured) > 1 else 0.0)
         if x - x != 0.0 or v - v != 0.0:          # inf or nan (cheaper than math.isfinite)
             raise NonFiniteState(self.step, self.step * self.dt)
         return x, v
 
     def advance(self, nbr_x: Sequence[float], nbr_v: Sequence[float],
-                integrate: bool = True) -> Signals:
-        """Evaluate the current stage with the neighbours' stage outputs and move on.
+                integrate: bool = True) -> Signals | None:
+        """Evaluate the current stage with the neighbours' stage outputs and move on; the
+        signals of stage 0 (the sample's), None at stages 1-3.
 
         With integrate=False only the signals at the current state are computed (used for
         the last sample at t_end); the state does not change.
         """
-        k, signals = self._derivative(self._input, nbr_x, nbr_v)
-        if not integrate:
-            return signals
-        self._k.append(k)
-        self.stage += 1
-        if self.stage == rk4.STAGES:
-            self.y = self._combine(self.y, self._k)
-            if not all(math.isfinite(c) for c in self.y):
+        stage = self.stage
+        if stage and integrate:
+            k, signals = self._derivative_k(self._input, nbr_x, nbr_v), None
+        else:
+            k, signals = self._derivative(self._input, nbr_x, nbr_v)
+            if not integrate:
+                return signals
+        ks = self._k
+        ks.append(k)
+        stage += 1
+        if stage == STAGES:                   # y_{n+1} (RK4 combine), then stage 0 from it
+            y = self.y = self._combine(self.y, ks)
+            if not self._finite(y):
                 raise NonFiniteState(self.step + 1, (self.step + 1) * self.dt)
             self._k, self.stage = [], 0
             self.step += 1
-        self._input = self._stage_inputs[self.stage](self.y, self._k[-1] if self._k else None)
+            self._input = self._stage_inputs[0](y, None)
+        else:
+            self.stage = stage
+            self._input = self._stage_inputs[stage](self.y, k)
         return signals
 
 
@@ -163,6 +188,22 @@ class AgentIntegrator:
         self.y, self.step, self.stage = list(snap["y"]), snap["step"], snap["stage"]
         self._k = [list(k) for k in snap["k"]]
         self._input = list(snap["input"])
+
+
+def _all_finite(y: Sequence[float]) -> bool:
+    return all(map(math.isfinite, y))
+
+
+def finite_check(size: int) -> Callable[[Sequence[float]], bool]:
+    """_all_finite for a state of `size` floats, as straight-line code: c - c is 0.0 for
+    every finite c and nan for inf or nan, so the sum is 0.0 exactly when all are finite."""
+    tape = Tape()
+    y = placeholders(tape, "y", size)
+    tape.lines.append(unpacking(y, "y"))
+    total = y[0] - y[0]
+    for c in y[1:]:
+        total = total + (c - c)
+    return tape.function("finite", ["y"], f"{tape.operand(total)} == 0.0")
 
 
 def build_integrator(spec: AgentSpec, in_weights: Sequence[float], dt: float,

@@ -25,13 +25,21 @@ from collections.abc import Callable, Sequence
 MAX_LENGTH = 1000
 
 
-def _safe(fn: Callable[..., float]) -> Callable[..., float]:
+DOMAIN_ERRORS = (ValueError, OverflowError, ZeroDivisionError)
+
+
+def _safe(fn: Callable[..., float], returns_float: bool = True) -> Callable[..., float]:
+    """fn with domain errors turned into nan. `wrapped.raw` is fn itself when fn always
+    returns a float (so that float(fn(...)) is fn(...)): agentd.core.trace calls it directly
+    and falls back to the wrapped helper only if it raises."""
     def wrapped(*args: float) -> float:
         try:
             return float(fn(*args))
-        except (ValueError, OverflowError, ZeroDivisionError):
+        except DOMAIN_ERRORS:
             return math.nan
 
+    if returns_float:
+        wrapped.raw = fn
     return wrapped
 
 
@@ -40,7 +48,7 @@ def _sign(a: float) -> float:
 
 
 FUNCTIONS: dict[str, tuple[int, Callable[..., float]]] = {
-    name: (arity, _safe(fn))
+    name: (arity, _safe(fn, returns_float=fn.__module__ == "math"))
     for name, arity, fn in [
         ("sin", 1, math.sin), ("cos", 1, math.cos), ("tan", 1, math.tan),
         ("asin", 1, math.asin), ("acos", 1, math.acos), ("atan", 1, math.atan),

@@ -27,6 +27,10 @@ DROP_REASONS = ("stale tag", "tag too far ahead", "duplicate tag", "unknown send
 SNAPSHOT_VERSION = 1
 
 
+_new_tuple = tuple.__new__      # tuple.__new__(StageValue, (...)): the same tuple as
+                                # StageValue(...), without its Python-level __new__
+
+
 class StageValue(NamedTuple):
     step: int
     stage: int
@@ -76,6 +80,7 @@ class AgentNode:
         self.conflict: Conflict | None = None
         self._window: list[StageValue | None] = [None] * self.window_size
         self._batch_first = 0              # sample index where the current batch starts
+        self._batch_size = settings.telemetry_batch
         self._batches: list[TelemetryBatch] = []
 
     # -- the lockstep ----------------------------------------------------------------------
@@ -95,8 +100,7 @@ class AgentNode:
         except NonFiniteState as exc:
             exc.agent = self.id
             raise
-        step, stage = divmod(tag, STAGES)
-        value = StageValue(step, stage, x, v)
+        value = _new_tuple(StageValue, (tag // STAGES, tag % STAGES, x, v))   # StageValue(...)
         self._window[tag % self.window_size] = value
         return value
 
@@ -188,7 +192,7 @@ class AgentNode:
             return False
         log = self.log
         log.append((tag // STAGES) * self.settings.dt, y_n, signals)
-        if len(log) == self.settings.telemetry_batch or last:
+        if tag // STAGES + 1 - self._batch_first == self._batch_size or last:
             self._batches.append(log.cut(self.id, self._batch_first, last, self.dropped))
             self._batch_first = tag // STAGES + 1
             return True

@@ -15,6 +15,8 @@ from agentd.core.control import SIGNAL_NAMES, Signals
 
 COLUMNS = ("t", *SIGNAL_NAMES)
 """Scalar columns of every sample (first-order agents carry v = 0 and s = z)."""
+_APPEND_ORDER = ("t", "x", "v", "z", "s", "zeta", "n_zeta", "u")   # SampleLog.append's
+assert sorted(_APPEND_ORDER) == sorted(COLUMNS)
 
 
 @dataclass
@@ -44,21 +46,24 @@ class SampleLog:
         self.order, self.n_params = order, n_params
         self.columns: dict[str, array] = {f: array("d") for f in COLUMNS}
         self.theta_hat = array("d")   # n_params entries per sample, row-major
+        # The columns' append methods in append()'s order (the arrays are emptied and
+        # refilled in place, never replaced, so these stay theirs).
+        self._appends = tuple(self.columns[f].append for f in _APPEND_ORDER)
 
     def __len__(self) -> int:
         return len(self.columns["t"])
 
     def append(self, t: float, y: Sequence[float], sig: Signals) -> None:
         split = self.order
-        c = self.columns
-        c["t"].append(t)
-        c["x"].append(y[0])
-        c["v"].append(y[1] if split == 2 else 0.0)
-        c["z"].append(sig.z)
-        c["s"].append(sig.s)
-        c["zeta"].append(y[-1])
-        c["n_zeta"].append(sig.n_zeta)
-        c["u"].append(sig.u)
+        at, ax, av, az, as_, azeta, an_zeta, au = self._appends
+        at(t)
+        ax(y[0])
+        av(y[1] if split == 2 else 0.0)
+        az(sig.z)
+        as_(sig.s)
+        azeta(y[-1])
+        an_zeta(sig.n_zeta)
+        au(sig.u)
         self.theta_hat.extend(y[split + 1:-1])
 
     def extend(self, batch: TelemetryBatch) -> None:

@@ -21,6 +21,8 @@ import math
 import types
 from collections.abc import Callable, Sequence
 
+from agentd.core.expr import DOMAIN_ERRORS
+
 
 class Untraceable(TypeError):
     """The traced code did something other than recordable arithmetic."""
@@ -75,18 +77,37 @@ class Tape:
         return outs
 
     def function(self, name: str, params: Sequence[str], result: str) -> Callable:
-        """The tape as `def name(params): ...; return result`, compiled with no builtins."""
+        """The tape as `def name(params): ...; return result`, compiled with no builtins.
+
+        Where the tape calls safe helpers (agentd.core.expr: domain errors give nan) that
+        have a raw function, the function returned calls the raw ones, and runs the tape
+        with the safe helpers instead, from the same inputs, if anything raises a domain
+        error: the same floats, without a wrapper's frame per call."""
+        args = ", ".join(params)
         body = "".join(f"    {line}\n" for line in self.lines)
-        source = f"def {name}({', '.join(params)}):\n{body}    return {result}\n"
-        try:
-            code = compile(source, f"<traced {name}>", "exec")
-        except (SyntaxError, RecursionError, MemoryError, ValueError):
-            raise Untraceable("the traced function does not compile") from None
-        fn_code = next(c for c in code.co_consts if isinstance(c, types.CodeType))
-        return types.FunctionType(fn_code, {"__builtins__": {}, **self.names}, name)
+        safe = _compiled(name, f"def {name}({args}):\n{body}    return {result}\n",
+                         self.names)
+        raw = {k: getattr(v, "raw", None) for k, v in self.names.items()}
+        if not any(raw.values()):
+            return safe
+        body = "".join(f"        {line}\n" for line in self.lines)
+        source = (f"def {name}({args}):\n    try:\n{body}    except _domain_errors:\n"
+                  f"        return _safe_{name}({args})\n    return {result}\n")
+        names = {k: raw[k] or v for k, v in self.names.items()}
+        return _compiled(name, source, {**names, "_domain_errors": DOMAIN_ERRORS,
+                                        f"_safe_{name}": safe})
 
     def listing(self, items: Sequence[object]) -> str:
         return "[" + ", ".join(self.operand(v) for v in items) + "]"
+
+
+def _compiled(name: str, source: str, names: dict[str, object]) -> Callable:
+    try:
+        code = compile(source, f"<traced {name}>", "exec")
+    except (SyntaxError, RecursionError, MemoryError, ValueError):
+        raise Untraceable("the traced function does not compile") from None
+    fn_code = next(c for c in code.co_consts if isinstance(c, types.CodeType))
+    return types.FunctionType(fn_code, {"__builtins__": {}, **names}, name)
 
 
 class Sym:

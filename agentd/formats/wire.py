@@ -126,6 +126,7 @@ def recorded_key(run: str, agent: str) -> str:
 STAGE_RECORD = struct.Struct("<BBqdd")
 _pack_stage, _unpack_stage = STAGE_RECORD.pack, STAGE_RECORD.unpack_from
 _HEAD = STAGE_RECORD.size
+_new_tuple = tuple.__new__
 
 
 def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes:
@@ -133,6 +134,19 @@ def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes
 
 
 def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
+    """The stage value of a record from `expected_sender`; WireError if it is not one."""
+    sender = expected_sender.encode()
+    if sender and len(payload) == _HEAD + len(sender) and payload.endswith(sender):  # hot path
+        ver, stage, step, x, v = _unpack_stage(payload)
+        if (ver == VERSION and step >= 0 and stage < STAGES and x - x == 0.0
+                and v - v == 0.0):
+            return _new_tuple(StageValue, (step, stage, x, v))   # StageValue(...), faster
+    return _checked_stage(payload, expected_sender)
+
+
+def _checked_stage(payload: bytes, expected_sender: str) -> StageValue:
+    """decode_stage with every check in turn: a record the hot path did not accept raises
+    here with the first reason that applies."""
     if len(payload) <= _HEAD:
         raise WireError("bad length")
     ver, stage, step, x, v = _unpack_stage(payload)

@@ -53,7 +53,7 @@ NUDGE_FETCH = 8               # tags a nudge asks for: a late value's successors
                               # a gap (a later value in) still asks for wire.MAX_PER_QUERY
 PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
 FETCH_TIMEOUT_S = 1.0
-LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per point
+LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per step
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
 IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
 
@@ -246,7 +246,7 @@ class Agent:
             return self._failure is not None
 
         # A neighbour's window query (a nudge, a catch-up) is answered here too, a few per
-        # point, instead of waiting for the control plane's next tick (up to 100 ms while
+        # step, instead of waiting for the control plane's next tick (up to 100 ms while
         # the lockstep runs); a flood stays the control plane's, bounded per tick.
         window_q, window_replies = self.window_q, self._window_replies
         while node.tag <= final:                 # one point per pass: advance() moves on
@@ -287,10 +287,11 @@ class Agent:
                         node.refuse(exc.reason)
                     else:
                         reason = node.deliver(j, value)
-                        if node.conflict is not None:
-                            raise ConflictingValues(self._conflict_text())
-                        if reason is not None and nudge_fetched and reason == "stale tag":
-                            self._note_twin(j, value.step * STAGES + value.stage)
+                        if reason is not None:          # a conflict is always a drop too
+                            if node.conflict is not None:
+                                raise ConflictingValues(self._conflict_text())
+                            if nudge_fetched and reason == "stale tag":
+                                self._note_twin(j, value.step * STAGES + value.stage)
                         if (value.step * STAGES + value.stage > node.tag
                                 and gap_fetched != node.tag and node.waits_after_gap(j)):
                             gap_fetched = node.tag          # once per awaited tag: a flood
@@ -298,7 +299,8 @@ class Agent:
                 j = missing()
             if advance():
                 self._publish_batches()
-            serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
+            if node.tag % STAGES == 0:
+                serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
             if every and node.tag % every == 0 and node.tag <= final:
                 self._checkpoints.put((node.step, node.snapshot()))
 
