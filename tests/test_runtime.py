@@ -16,6 +16,7 @@ import msgpack
 import numpy as np
 import pytest
 
+from agentd.core.generate import ring_with_chords
 from agentd.core.reference import simulate
 from agentd.formats import rrd, wire
 from agentd.formats.recording import signal_paths
@@ -93,6 +94,26 @@ def test_distributed_run_equals_the_centralised_solver(path, coupling, tmp_path)
     edges = {(e["first"], e["second"]) for e in graph["GraphEdges:edges"][0]}
     assert edges == {(e.source, e.listener) for e in topo.graph.edges}
     assert graph["GraphEdges:graph_type"] == [[2]]          # directed
+
+
+def test_start_times_are_the_agents_own_while_the_launcher_is_still_spawning(
+        tmp_path, write_topology):
+    """24 agents: the first ones pass their start barrier (their neighbours are up) while
+    the launcher is still starting the rest and not yet reading their events. started_s
+    is when the agent passed it (its own clock), not when the launcher read the line; read
+    late, the lockstep of the first agents seemed to end after their results arrived, and
+    the harness's lockstep rate at N = 64 came out at half the real one."""
+    path = write_topology(ring_with_chords(24, chords=0, t_end=0.3, seed=24))
+    result, out = launch(path, tmp_path)
+    assert result.returncode in (0, 1), result.stderr
+    agents = out["agents"].values()
+    assert len(agents) == 24
+    for agent in agents:
+        assert 0 < agent["started_s"] <= out["startup_s"]
+        assert agent["started_s"] + agent["run_s"] < agent["launcher_s"], agent["id"]
+    # The first agents were past their barrier long before the last one was started.
+    first = min(a["started_s"] for a in agents)
+    assert first < out["startup_s"] - 0.5, (first, out["startup_s"])
 
 
 @pytest.mark.parametrize("links", ["unix", "tcp"])

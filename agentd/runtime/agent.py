@@ -445,7 +445,9 @@ class Agent:
             try:
                 await self._start_barrier()
                 t_start, cpu_start = time.perf_counter(), time.process_time()
-                emit("started", id=self.id, barrier_s=t_start - t0)
+                # `at`: this host's monotonic clock, which the launcher shares; it may
+                # read this line late (at N = 64, seconds late while still spawning).
+                emit("started", id=self.id, barrier_s=t_start - t0, at=time.monotonic())
                 await self._integrate()
                 t_run = time.perf_counter() - t_start
                 run_cpu = time.process_time() - cpu_start

@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import json
+import math
 import os
 import re
 import secrets
@@ -318,6 +319,7 @@ class Launcher:
 
     async def run(self) -> int:
         self.t0 = time.perf_counter()
+        self.t0_clock = time.monotonic()    # the children's clock for `started` events
         hub_net, self.child_net = self._hub_and_children()
         try:
             hub = open_session(hub_net)
@@ -438,6 +440,17 @@ class Launcher:
             return [a.id for a in self.topo.agents]
         return list(self.opts.agents)
 
+    def _passed_s(self, started: dict) -> float:
+        """When (launcher time) an agent passed its start barrier: its `started` event's
+        own time on this host's monotonic clock. The arrival time can be seconds later:
+        the launcher reads its children's events only once it has started them all. The
+        arrival time if `at` is missing or not plausible (never after the arrival)."""
+        arrived = started["launcher_s"]
+        at = started.get("at")
+        if not isinstance(at, float) or not math.isfinite(at):
+            return arrived
+        return min(max(at - self.t0_clock, 0.0), arrived)
+
     def _results(self) -> dict[str, dict]:
         """Each child's result event; an agent's with `started_s`, when (launcher time) it
         passed its start barrier, so run_s can be placed on the launcher's clock."""
@@ -446,7 +459,7 @@ class Launcher:
             started = None
             for e in c.events:
                 if e.get("event") == "started":
-                    started = e["launcher_s"]
+                    started = self._passed_s(e)
                 elif e.get("event") in ("result", "recorded"):
                     out[e.get("id", "observer")] = (e if started is None
                                                     else {**e, "started_s": started})
@@ -454,7 +467,7 @@ class Launcher:
 
     def _startup_s(self) -> float | None:
         """Seconds from launch until the last agent passed its start barrier."""
-        times = [e["launcher_s"] for c in self.children for e in c.events
+        times = [self._passed_s(e) for c in self.children for e in c.events
                  if e.get("event") == "started"]
         return max(times) if times else None
 
