@@ -52,6 +52,16 @@ def test_the_floor_as_a_sparse_mesh_links_only_along_the_graph():
         floor.parser().parse_args(["--sparse", "--hub-routed"])
 
 
+def test_the_floor_is_timed_from_its_last_member_up_to_its_last_one_done():
+    floor = _tool("floor")
+    # Member 0 was up 3 s before member 2 and waited for it: the ring ran 100.5 -> 102.
+    members = [{"started": 97.5, "ended": 101.9}, {"started": 99.0, "ended": 102.0},
+               {"started": 100.5, "ended": 101.95}]
+    assert floor.lockstep_wall(members) == 102.0 - 100.5
+    result = floor.ring(3, 300)
+    assert 0 < result["wall_s"] < 60
+
+
 def test_a_floor_ring_that_does_not_finish_is_reported_not_waited_for():
     floor = _tool("floor")
     opts = floor.parser().parse_args(["--timeout", "0.01"])

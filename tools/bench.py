@@ -202,7 +202,9 @@ def all_running_s(agents) -> float:
     """The lockstep's run time once every agent runs: from the last agent past its start
     barrier to the last one done (launcher clock). An agent's own run_s also counts its
     wait for neighbours that started later (0.2-0.3 s at N = 64), which is start-up, not
-    lockstep; the floor is timed the same way, after all its members are up."""
+    lockstep. The floor is timed the same way (tools/floor.py: from the last member past
+    its start to the last one done). Both use the agents' own clocks: the launcher reads
+    its children's lines late while it is still starting them."""
     agents = list(agents)
     if all("started_s" in a for a in agents):
         return (max(a["started_s"] + a["run_s"] for a in agents)
@@ -653,7 +655,8 @@ def write_markdown(r: dict, path: Path) -> None:
               "N (for `hold`, one exchange per step); the last ratio is over the floor on "
               "the same graph (1b). Steps/s are RK4 steps of the whole "
               "system per second of run time, from the last agent past its start barrier to "
-              "the last one done (the floor is timed once all its members are up).", "",
+              "the last one done (the floor is timed the same way: from the last member "
+              "past its start to the last one done).", "",
               "| graph | N | order | coupling | steps/s | agent-steps/s | agent-stages/s | "
               "ratio to floor | CPU us per agent-stage | RSS MB per agent | "
               "ratio to the floor on its graph |",

@@ -10,7 +10,8 @@ Process i listens to process i-1 only (or, with `--graph`, to its agent's in-nei
 topology file: agentd's subscriptions without agentd). In every round each process
 publishes a stage record (agentd.formats.wire, step = round) and waits for its
 neighbours' records of the same round.
-Prints one JSON line: agent-stage exchanges per second and CPU microseconds per agent-stage
+Prints one JSON line: agent-stage exchanges per second (from the last member past its start
+to the last one done, as tools/bench.py times agentd) and CPU microseconds per agent-stage
 (all threads of the ring's processes).
 Receive mechanisms: `fifo` (Zenoh FIFO channel, blocking recv), `ring` (Zenoh ring channel,
 blocking recv: what agentd uses), `ring-poll` (ring channel, try_recv in a loop), `queue`
@@ -179,7 +180,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
             pending.discard(r)
 
     pin_lockstep_thread()      # split: the rounds' thread onto the lockstep CPUs
-    cpu0, t0 = time.process_time(), time.perf_counter()
+    cpu0, t0, started = time.process_time(), time.perf_counter(), time.monotonic()
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
     elif recv == "direct":
@@ -187,7 +188,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
         direct["done"].wait()
     else:
         blocking()
-    wall, cpu = time.perf_counter() - t0, time.process_time() - cpu0
+    wall, cpu, ended = time.perf_counter() - t0, time.process_time() - cpu0, time.monotonic()
     time.sleep(0.2)   # the right neighbour still needs our last message
     token.undeclare()
     for _, lane, _ in lanes[1:]:
@@ -195,7 +196,8 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     sub.undeclare()
     pub.undeclare()
     session.close()
-    return {"wall_s": wall, "cpu_s": cpu, "received": received[0],
+    return {"wall_s": wall, "cpu_s": cpu, "received": received[0], "started": started,
+            "ended": ended,
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
@@ -277,7 +279,7 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
         hub.close()
         if private:
             shutil.rmtree(private, ignore_errors=True)
-    wall = max(r["wall_s"] for r in results)
+    wall = lockstep_wall(results)
     cpu = sum(r["cpu_s"] for r in results)
     return {"recv": recv, "express": opts.express, "lowlatency": opts.lowlatency,
             "runtime": opts.runtime or "agentd", "placement": opts.placement,
@@ -287,6 +289,14 @@ def ring(n: int, rounds: int, recv: str = "ring", opts: argparse.Namespace | Non
             "agent_stages_per_s": n * rounds / wall,
             "cpu_us_per_agent_stage": 1e6 * cpu / (n * rounds),
             "rss_mb": max(r["rss_mb"] for r in results)}
+
+
+def lockstep_wall(results: list[dict]) -> float:
+    """From the last member past its start (its neighbours up) to the last one done, on
+    the host's monotonic clock, as tools/bench.py times agentd. With --sparse a member
+    waits for its neighbours only, so the first ones' own wall also counts the seconds
+    until the whole ring is up (at N = 64 it halved the measured rate)."""
+    return max(r["ended"] for r in results) - max(r["started"] for r in results)
 
 
 def _collect(procs: list[subprocess.Popen], deadline: float) -> list[dict]:
