@@ -77,6 +77,17 @@ def test_bench_help():
     assert out.returncode == 0 and "--quick" in out.stdout
 
 
+def test_versus_passes_what_follows_the_double_dash_to_both_launches():
+    versus = _tool("versus")
+    a = versus.parse(["ee31db3", "--reps", "2", "--t-end", "60", "--", "--record", "r.rrd",
+                      "--coupling", "hold"])
+    assert (a.commit, a.reps, a.t_end) == ("ee31db3", 2, "60")
+    assert a.args == ["--record", "r.rrd", "--coupling", "hold"]
+    assert versus.parse(["HEAD"]).args == []
+    with pytest.raises(SystemExit):
+        versus.parse(["HEAD", "--record", "r.rrd"])       # not after --: refused
+
+
 @pytest.mark.slow
 @pytest.mark.skipif(not (ROOT / ".git").exists(), reason="needs the git repository")
 def test_versus_runs_both_trees_and_removes_its_worktree():

@@ -52,15 +52,27 @@ def run(tree: Path, topology: str, t_end: str, args: list[str]) -> dict:
             / (len(agents) * stages)}
 
 
-def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+def parse(argv: list[str]) -> argparse.Namespace:
+    """The options, and in `args` whatever follows `--` (for both launches). argparse
+    itself cannot take a second positional list after options that follow the commit."""
+    both: list[str] = []
+    if "--" in argv:
+        k = argv.index("--")
+        argv, both = argv[:k], argv[k + 1:]
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                epilog="after --: arguments for both launches")
     p.add_argument("commit")
     p.add_argument("--reps", type=int, default=6)
     p.add_argument("--t-end", default="40")
     p.add_argument("--topology", default="topologies/psillakis-first-order.toml")
     p.add_argument("--this-args", default="", help="arguments for this tree's launches only")
-    p.add_argument("args", nargs="*", help="after --: arguments for both launches")
-    a = p.parse_args()
+    a = p.parse_args(argv)
+    a.args = both
+    return a
+
+
+def main() -> None:
+    a = parse(sys.argv[1:])
     with tempfile.TemporaryDirectory(prefix="agentd-versus-") as tmp:
         old = Path(tmp) / "old"
         subprocess.run(["git", "-C", str(ROOT), "worktree", "add", "--detach", str(old),
