@@ -180,7 +180,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
             pending.discard(r)
 
     pin_lockstep_thread()      # split: the rounds' thread onto the lockstep CPUs
-    cpu0, t0, started = time.process_time(), time.perf_counter(), time.monotonic()
+    cpu0, started = time.process_time(), time.monotonic()
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
     elif recv == "direct":
@@ -188,7 +188,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
         direct["done"].wait()
     else:
         blocking()
-    wall, cpu, ended = time.perf_counter() - t0, time.process_time() - cpu0, time.monotonic()
+    cpu, ended = time.process_time() - cpu0, time.monotonic()
     time.sleep(0.2)   # the right neighbour still needs our last message
     token.undeclare()
     for _, lane, _ in lanes[1:]:
@@ -196,8 +196,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     sub.undeclare()
     pub.undeclare()
     session.close()
-    return {"wall_s": wall, "cpu_s": cpu, "received": received[0], "started": started,
-            "ended": ended,
+    return {"cpu_s": cpu, "received": received[0], "started": started, "ended": ended,
             "rss_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024}
 
 
