@@ -174,3 +174,42 @@ def test_bench_targets_give_each_verdict_from_the_measured_figures():
     got = {t["name"]: t["met"] for t in bench.targets(results)}
     assert [met for name, met in got.items() if "N = 4" in name or "[us]" in name] == [
         False, False]
+
+
+def test_cold_cache_times_every_part_of_the_point_at_every_size():
+    """tools/cold_cache.py: each part of the lockstep's point, warm and with memory written
+    between points; the CLI prints the same as JSON and refuses a negative size."""
+    cold = _tool("cold_cache")
+    result = cold.measure([0, 1], points=40, reps=1)
+    assert set(result["us_per_point"]) == set(cold.PARTS)
+    for row in result["us_per_point"].values():
+        assert set(row) == {"0", "1"}
+        assert all(0 < us < 1e6 for us in row.values()), row
+    with pytest.raises(ValueError, match="unknown part"):
+        cold.per_point("everything", 0, 4)
+    tool = [sys.executable, str(ROOT / "tools" / "cold_cache.py")]
+    out = subprocess.run([*tool, "--points", "20", "--reps", "1", "--evict-mb", "0", "1",
+                          "--json"], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    assert json.loads(out.stdout)["evict_mb"] == [0, 1]
+    bad = subprocess.run([*tool, "--evict-mb", "-1"], capture_output=True, text=True,
+                         timeout=60)
+    assert bad.returncode == 2 and "--evict-mb" in bad.stderr
+
+
+def test_bench_writes_the_cold_cache_table_with_the_lockstep_in_a_run():
+    """Table 9b of BENCHMARKS.md from a results dict: a row per part, a column per size,
+    and the lockstep thread's CPU per agent-stage of section 2's paper case 1 (exact)."""
+    bench = _tool("bench")
+    results = {"cold_cache": {"reps": 3, "points": 1000, "evict_mb": [0, 2],
+                              "us_per_point": {p: {"0": 10.0, "2": 30.0}
+                                               for p in ("codec", "point")}},
+               "lockstep": [{"shape": "paper", "order": 1, "coupling": "hold", "reps": [
+                                 {"lockstep_us_per_agent_stage": 1.0}]},
+                            {"shape": "paper", "order": 1, "coupling": "exact", "reps": [
+                                 {"lockstep_us_per_agent_stage": v} for v in (80, 95, 90)]}]}
+    text = "\n".join(bench.cold_cache_table(results))
+    assert "| part | 0 MB | 2 MB |" in text
+    assert "| the whole point (codec and node) | 10 | 30 |" in text
+    assert "| the wire codec (2 records decoded, 1 encoded) | 10 | 30 |" in text
+    assert "used 90 [80, 95] us of CPU per agent-stage" in text

@@ -26,6 +26,8 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import cold_cache  # tools/cold_cache.py, beside this file
+
 from agentd.core import reference, vectorised
 from agentd.core.generate import random_strongly_connected, ring_with_chords
 from agentd.formats import rrd
@@ -37,6 +39,7 @@ ROOT = Path(__file__).resolve().parent.parent
 FLOOR = ROOT / "tools" / "floor.py"
 PAPER = {1: ROOT / "topologies" / "psillakis-first-order.toml",
          2: ROOT / "topologies" / "psillakis-second-order.toml"}
+COLD_MB, COLD_POINTS = [0, 2, 8], 1000     # tools/cold_cache.py: MB between points
 MARKER = "<!-- generated tables end; text below is kept by tools/bench.py -->"
 
 
@@ -164,6 +167,8 @@ def launch(path: Path, *args: str) -> dict:
             "agent_steps_per_s": n * steps / run_s,
             "agent_stages_per_s": n * stages / run_s,
             "cpu_us_per_agent_stage": 1e6 * sum(a["run_cpu_s"] for a in agents) / (n * stages),
+            "lockstep_us_per_agent_stage": 1e6 * sum(a["lockstep_cpu_s"] for a in agents)
+            / (n * stages),
             "rss_mb": max(a["rss_mb"] for a in agents), "startup_s": data["startup_s"],
             "reached": data["summary"]["reached"], "observer": data.get("observer"),
             "final": {i: a["state"] for i, a in data["agents"].items()}}
@@ -391,6 +396,8 @@ def main() -> None:
     results["levers"] = levers(reps, 2000 if a.quick else 6000)
     section("mathematics per agent-stage")
     results["mathematics"] = mathematics(reps)
+    section("the lockstep's Python per point, warm and with the caches evicted")
+    results["cold_cache"] = cold_cache.measure(COLD_MB, COLD_POINTS, reps)
 
     with tempfile.TemporaryDirectory() as tmpdir:
         tmp = Path(tmpdir)
@@ -818,6 +825,8 @@ def write_markdown(r: dict, path: Path) -> None:
               f"{fmt(stats(m['generated_us']))} |",
               f"| the laws as written, closures (the issue's baseline) | "
               f"{fmt(stats(m['closures_us']))} |"]
+    if "cold_cache" in r:
+        lines += cold_cache_table(r)
     lines += ["", "## Targets (issue #12), this run", "",
               "| target | measured | wanted | met |", "|---|---|---|---|"]
     for t in r["targets"]:
@@ -835,6 +844,36 @@ def write_markdown(r: dict, path: Path) -> None:
     if path.exists() and MARKER in path.read_text():
         kept = path.read_text().split(MARKER, 1)[1]
     path.write_text("\n".join(lines) + "\n\n" + MARKER + kept)
+
+
+def cold_cache_table(r: dict) -> list[str]:
+    """Table 9b: tools/cold_cache.py's parts by MB written between points, and the
+    lockstep thread's CPU per agent-stage in section 2's paper case 1 run (exact)."""
+    c = r["cold_cache"]
+    sizes = [str(mb) for mb in c["evict_mb"]]
+    names = {"codec": "the wire codec (2 records decoded, 1 encoded)",
+             "integrator": "the integrator (law, plant, RK4 stage)",
+             "node": "the node (outgoing, 2 deliveries, missing, advance)",
+             "point": "the whole point (codec and node)"}
+    lines = ["", "## 9b. The lockstep's Python per point, warm and with the caches evicted",
+             "", f"`tools/cold_cache.py`: agent 1 of paper case 1 driven in memory (no Zenoh), "
+             f"best of {c['reps']} runs of {c['points']} points; between two points it writes "
+             "M MB of other memory, as the other processes sharing a CPU do between two "
+             "points of one agent. Microseconds per point (an agent-stage under exact "
+             "coupling).", "",
+             "| part | " + " | ".join(f"{mb} MB" for mb in sizes) + " |",
+             "|---|" + "---|" * len(sizes)]
+    for part, row in c["us_per_point"].items():
+        lines.append(f"| {names.get(part, part)} | "
+                     + " | ".join(f"{row[mb]:.3g}" for mb in sizes) + " |")
+    row = next((x for x in r.get("lockstep", []) if x["shape"] == "paper"
+                and x["order"] == 1 and x["coupling"] == "exact"), None)
+    if row and all("lockstep_us_per_agent_stage" in x for x in row["reps"]):
+        lockstep = stats([x["lockstep_us_per_agent_stage"] for x in row["reps"]])
+        lines += ["", "In a run (section 2, paper case 1, exact) the lockstep thread used "
+                  f"{fmt(lockstep)} us of CPU per agent-stage, Zenoh's `recv` and `put` "
+                  "included."]
+    return lines
 
 
 if __name__ == "__main__":
