@@ -213,3 +213,26 @@ def test_bench_writes_the_cold_cache_table_with_the_lockstep_in_a_run():
     assert "| the whole point (codec and node) | 10 | 30 |" in text
     assert "| the wire codec (2 records decoded, 1 encoded) | 10 | 30 |" in text
     assert "used 90 [80, 95] us of CPU per agent-stage" in text
+
+
+def test_bench_judges_n64_against_the_faster_of_its_two_ring_floors():
+    """The ring floor at N = 64 is measured in section 1 and again in 1b; a slow sample of
+    one must not meet the N = 64 targets: the verdict uses the faster."""
+    bench = _tool("bench")
+    ring = [{"agent_stages_per_s": 1.2e4}, {"agent_stages_per_s": 1.1e4}]
+    results = {
+        "floor": {"4": [{"agent_stages_per_s": 1e4}], "64": [{"agent_stages_per_s": 2e4}]},
+        "floor_on_graph": [{"shape": "ring", "agents": 64,
+                            "reps": [{"agent_stages_per_s": 3e4}, {"failed": ["timeout"]}]}],
+        "lockstep": [{"shape": "ring", "agents": 64, "order": 1, "coupling": "exact",
+                      "reps": [{**x, "rss_mb": 38.0, "startup_s": 7.0} for x in ring]}],
+        "levers": [], "mathematics": {"traced_us": [5.0], "generated_us": [9.0],
+                                      "closures_us": [20.0]},
+    }
+    got = {t["name"]: t for t in bench.targets(results)}
+    ring64 = next(t for name, t in got.items() if "N = 64 (ring: " in name)
+    assert (ring64["measured"], ring64["met"]) == (0.3833, False)   # 1.15e4 / 3e4
+    results["floor_on_graph"] = []                                  # section 1 alone
+    got = {t["name"]: t for t in bench.targets(results)}
+    ring64 = next(t for name, t in got.items() if "N = 64 (ring: " in name)
+    assert (ring64["measured"], ring64["met"]) == (0.575, True)     # 1.15e4 / 2e4

@@ -559,6 +559,15 @@ def targets(r: dict) -> list[dict]:
                         "target": f"{'<' if below else '>='} {target:g}",
                         "met": measured < target if below else measured >= target})
 
+    # The ring floor at N = 64 is measured twice in a full run (section 1, and the ring in
+    # 1b); this VM has given one of them half the other's rate. The N = 64 verdicts use the
+    # faster of the two, so a slow floor sample cannot meet a target.
+    if 64 in floor_rate:
+        again = _median([x["agent_stages_per_s"] for g in r.get("floor_on_graph", [])
+                         if g["agents"] == 64 and g["shape"] == "ring"
+                         for x in g["reps"] if "agent_stages_per_s" in x])
+        floor_rate[64] = max(floor_rate[64], again or 0.0)
+
     def ratio(n: int, shape: str) -> float | None:
         return _median([x["agent_stages_per_s"] / floor_rate[n] for run in r["lockstep"]
                         if run["agents"] == n and run["shape"] == shape
@@ -571,10 +580,10 @@ def targets(r: dict) -> list[dict]:
     else:                                  # JSON of runs before the pairs
         add("exact lockstep / floor, N = 4 (paper case 1)", ratio(4, "paper"), 0.70, False)
     if 64 in floor_rate:
-        add("exact lockstep / floor, N = 64 (ring with chords)", ratio(64, "ring+chords"),
-            0.50, False)
-        add("exact lockstep / floor, N = 64 (ring: the floor's own graph)", ratio(64, "ring"),
-            0.50, False)
+        add("exact lockstep / floor, N = 64 (ring with chords; the faster ring floor of "
+            "sections 1 and 1b)", ratio(64, "ring+chords"), 0.50, False)
+        add("exact lockstep / floor, N = 64 (ring: the floor's own graph; the faster ring "
+            "floor of sections 1 and 1b)", ratio(64, "ring"), 0.50, False)
     for c in r.get("paper", []):
         add(f"paper case {c['order']} end to end, recorded, exact [s]",
             _median([x["wall_s"] for x in c["reps"]]), 15.0 if c["order"] == 1 else 25.0, True)
