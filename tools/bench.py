@@ -856,7 +856,7 @@ def write_markdown(r: dict, path: Path) -> None:
 
 
 def cold_cache_table(r: dict) -> list[str]:
-    """Table 9b: tools/cold_cache.py's parts by MB written between points, and the
+    """Table 9b: tools/cold_cache.py's parts by MB touched between points, and the
     lockstep thread's CPU per agent-stage in section 2's paper case 1 run (exact)."""
     c = r["cold_cache"]
     sizes = [str(mb) for mb in c["evict_mb"]]
@@ -866,10 +866,10 @@ def cold_cache_table(r: dict) -> list[str]:
              "point": "the whole point (codec and node)"}
     lines = ["", "## 9b. The lockstep's Python per point, warm and with the caches evicted",
              "", f"`tools/cold_cache.py`: agent 1 of paper case 1 driven in memory (no Zenoh), "
-             f"best of {c['reps']} runs of {c['points']} points; between two points it writes "
-             "M MB of other memory, as the other processes sharing a CPU do between two "
-             "points of one agent. Microseconds per point (an agent-stage under exact "
-             "coupling).", "",
+             f"best of {c['reps']} runs of {c['points']} points; between two points it touches "
+             "M MB of other memory (M/2 MB copied into another M/2 MB), as the other "
+             "processes sharing a CPU do between two points of one agent. Microseconds per "
+             "point (an agent-stage under exact coupling).", "",
              "| part | " + " | ".join(f"{mb} MB" for mb in sizes) + " |",
              "|---|" + "---|" * len(sizes)]
     for part, row in c["us_per_point"].items():

@@ -7,12 +7,13 @@ points, as they are in a run (BENCHMARKS.md, thirteenth pass: why the same code 
 One agent of paper case 1 (agent 1, two in-neighbours) is driven in memory, no Zenoh: per
 point its outgoing value is encoded, one record per in-neighbour is decoded and delivered,
 and the point is evaluated (`AgentNode.outgoing/deliver/missing/advance`, the lockstep
-thread's Python in `agentd.runtime.agent`). Between two points the tool writes M MB of
-other memory, as the other processes sharing a CPU do between two points of one agent
-(at N = 4 under `--placement split`, three other lockstep threads run between them); only
-the point itself is timed. Parts: the wire codec alone, the integrator alone (law, plant,
-RK4 stage), the node with values already decoded, the whole point. Each figure is the
-best of --reps runs (the least disturbed), in microseconds per point.
+thread's Python in `agentd.runtime.agent`). Between two points the tool touches M MB of
+other memory (it copies M/2 MB into another M/2 MB), as the other processes sharing a CPU
+do between two points of one agent (at N = 4 under `--placement split`, three other
+lockstep threads run between them); only the point itself is timed. Parts: the wire codec
+alone, the integrator alone (law, plant, RK4 stage), the node with values already decoded,
+the whole point. Each figure is the best of --reps runs (the least disturbed), in
+microseconds per point.
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ def _evictor(mb: int):
 
 
 def per_point(part: str, evict_mb: int, points: int) -> float:
-    """Microseconds per point of `part`, `evict_mb` MB written between points."""
+    """Microseconds per point of `part`, `evict_mb` MB touched between points."""
     topo = load(PAPER_CASE_1)
     node = build_node(topo, AGENT)
     nbrs = node.neighbours
@@ -116,7 +117,7 @@ def main() -> None:
     if a.json:
         print(json.dumps(result))
         return
-    print(f"us per point (best of {a.reps}), MB written between points: "
+    print(f"us per point (best of {a.reps}), MB touched between points: "
           + " ".join(map(str, a.evict_mb)))
     for part, row in result["us_per_point"].items():
         print(f"{part:<11}" + "".join(f"{row[str(mb)]:9.2f}" for mb in a.evict_mb))
