@@ -1,6 +1,6 @@
 """The lockstep's Python per point, with warm caches and with the caches evicted between
 points, as they are in a run (BENCHMARKS.md, thirteenth pass: why the same code costs
-3-6x as much in a loaded process as in isolation).
+2-12x as much in a loaded process as in isolation).
 
     python tools/cold_cache.py [--points 2000] [--reps 3] [--evict-mb 0 2 8] [--json]
 
@@ -24,6 +24,7 @@ import time
 from pathlib import Path
 
 from agentd.core.node import StageValue, build_node
+from agentd.core.rk4 import STAGES
 from agentd.formats import wire
 from agentd.formats.topology import load
 
@@ -51,9 +52,9 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
     topo = load(PAPER_CASE_1)
     node = build_node(topo, AGENT)
     nbrs = node.neighbours
-    records = {j: [wire.encode_stage(j, t // 4, t % 4, 0.1, 0.0) for t in range(points + 1)]
+    records = {j: [wire.encode_stage(j, *divmod(t, STAGES), 0.1, 0.0) for t in range(points + 1)]
                for j in nbrs}
-    values = [tuple.__new__(StageValue, (t // 4, t % 4, 0.1, 0.0)) for t in range(points + 1)]
+    values = [StageValue(*divmod(t, STAGES), 0.1, 0.0) for t in range(points + 1)]
     outgoing, deliver, missing, advance = node.outgoing, node.deliver, node.missing, node.advance
     encode, decode = wire.encode_stage, wire.decode_stage
     integ = node.integrator
@@ -81,7 +82,7 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
         elif part == "codec":
             for j in nbrs:
                 decode(records[j][k], j)
-            encode(AGENT, k // 4, k % 4, 0.1, 0.0)
+            encode(AGENT, *divmod(k, STAGES), 0.1, 0.0)
         elif part == "integrator":
             integ.stage_output()
             integ.advance(xs, vs)
