@@ -155,6 +155,9 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
         raise TopologyError([f"{path}: cannot read: {exc.strerror}"]) from None
     if len(raw) > limits.max_file_bytes:
         raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
+    global _last_loaded
+    if _last_loaded is not None and _last_loaded[:3] == (path, raw, limits):
+        return _last_loaded[3]
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -165,7 +168,16 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
         raise TopologyError([f"{path}: not valid TOML: {exc}"]) from None
     except (RecursionError, MemoryError):
         raise TopologyError([f"{path}: not valid TOML: nested too deeply"]) from None
-    return parse(data, path, limits)
+    topo = parse(data, path, limits)
+    _last_loaded = (path, raw, limits, topo)
+    return topo
+
+
+# The last file load() validated: (path, its bytes, limits, the Topology). The same bytes
+# give the same frozen Topology, so it is handed out again without parsing: a launcher's
+# zygote loads the file once and every child it forks inherits this (at 64 agents the
+# parse, ~45 ms each, was a third of a child's start-up CPU). The file is read every time.
+_last_loaded: tuple[str, bytes, Limits, Topology] | None = None
 
 
 def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS) -> Topology:

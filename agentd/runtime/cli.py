@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import argparse
 import contextlib
+import functools
+import io
 import json
 import math
 import os
@@ -85,6 +87,7 @@ def printable(text: str) -> str:
     return "".join(ch if ch.isprintable() or ch == "\n" else repr(ch)[1:-1] for ch in text)
 
 
+@functools.cache   # built once (a zygote's children inherit it: ~9 ms of a child's start)
 def _parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="agentd", description=__doc__.splitlines()[0])
     sub = p.add_subparsers(dest="command", required=True)
@@ -603,6 +606,21 @@ def cmd_export(args: argparse.Namespace) -> int:
 COMMANDS = {"launch": cmd_launch, "keys": cmd_keys, "simulate": cmd_simulate, "check": cmd_check,
             "plot": cmd_plot, "export": cmd_export, "agent": cmd_agent,
             "observer": cmd_observer}
+
+
+def preload(argv: list[str]) -> None:
+    """In the zygote, before it forks the child that will run `argv`: load the topology
+    that child will load, so that every forked child inherits the validated file
+    (formats.topology keeps the last one it loaded and hands it out again for the same
+    bytes). Silent: a bad command line or file is the child's to report."""
+    with contextlib.redirect_stderr(io.StringIO()):
+        try:
+            args = _parser().parse_args(argv)
+        except SystemExit:
+            return
+    if args.command in ("agent", "observer"):
+        with contextlib.suppress(Exception):
+            load(args.topology, _limits(args))
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -43,6 +43,7 @@ SPAWN_TIMEOUT_S = 15.0       # a zygote that does not answer (stopped, hung): ex
 
 def serve(sock: socket.socket) -> None:
     """Fork a child per request until the launcher closes its end."""
+    from agentd.runtime.cli import preload
     while True:
         try:
             data, fds, _, _ = socket.recv_fds(sock, MAX_REQUEST, 2)
@@ -56,6 +57,7 @@ def serve(sock: socket.socket) -> None:
             sock.send(b'{"error": "a request needs two file descriptors"}')
             continue
         request = json.loads(data)
+        preload(request["argv"])            # the topology, parsed once for every child
         pid_r, pid_w = os.pipe()
         try:
             middle = os.fork()
