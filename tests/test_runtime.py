@@ -111,9 +111,10 @@ def test_start_times_are_the_agents_own_while_the_launcher_is_still_spawning(
     for agent in agents:
         assert 0 < agent["started_s"] <= out["startup_s"]
         assert agent["started_s"] + agent["run_s"] < agent["launcher_s"], agent["id"]
-    # The first agents were past their barrier long before the last one was started.
+    # The first agents were past their barrier before the last one was started, i.e.
+    # before the launcher read any event.
     first = min(a["started_s"] for a in agents)
-    assert first < out["startup_s"] - 0.5, (first, out["startup_s"])
+    assert first < out["spawned_s"], (first, out["spawned_s"])
 
 
 @pytest.mark.parametrize("links", ["unix", "tcp"])

@@ -124,6 +124,7 @@ class Launcher:
         self._stop = asyncio.Event()
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
         self._zygote: Zygote | None = None       # forks the children (--spawn fork)
+        self.spawned_s: float | None = None      # when every child had been started
 
     def _command(self, role: str, *extra: str, link: str) -> list[str]:
         """A child's command line; `link` names its own Unix socket (peer mesh only)."""
@@ -356,6 +357,7 @@ class Launcher:
                                   self._command("agent", "--id", a,
                                                 *(["--record"] if observed else []),
                                                 link=f"a{k}"))
+            self.spawned_s = time.perf_counter() - self.t0
             watchers = [asyncio.create_task(self._watch(c)) for c in self.children]
             all_done = asyncio.ensure_future(asyncio.gather(*watchers))
             stop = asyncio.ensure_future(self._stop.wait())
@@ -528,7 +530,7 @@ class Launcher:
         self._write_json({"status": status, **base, "summary": summary,
                           "final_state": final_state, "error_estimate": estimate,
                           "launcher_cpu_s": time.process_time(),
-                          "startup_s": self._startup_s()})
+                          "startup_s": self._startup_s(), "spawned_s": self.spawned_s})
         return EXIT_REACHED if reached else EXIT_NOT_REACHED
 
     def _write_json(self, data: dict) -> None:
