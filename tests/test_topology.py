@@ -206,5 +206,6 @@ def test_preload_loads_what_the_child_will_and_says_nothing(tmp_path, capsys, mo
     monkeypatch.setattr(topology, "parse", lambda *a: pytest.fail("parsed again"))
     assert load(path).agent("1").id == "1"
     cli.preload(["agent", "--no-such-flag"])
+    cli.preload(["agent", "--help"])
     cli.preload(["observer", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "r.rrd")])
     assert capsys.readouterr() == ("", "")

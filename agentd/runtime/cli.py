@@ -613,7 +613,7 @@ def preload(argv: list[str]) -> None:
     that child will load, so that every forked child inherits the validated file
     (formats.topology keeps the last one it loaded and hands it out again for the same
     bytes). Silent: a bad command line or file is the child's to report."""
-    with contextlib.redirect_stderr(io.StringIO()):
+    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
         try:
             args = _parser().parse_args(argv)
         except SystemExit:

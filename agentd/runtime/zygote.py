@@ -15,6 +15,10 @@ child is the launcher's own child, as with exec: the launcher waits for it, and 
 parent-death signal when the launcher dies; the zygote is needed only to start children.
 It exits when the launcher closes the socket or dies. `launch --spawn exec` starts
 children the plain way.
+
+Before each fork the zygote loads the request's topology file (`cli.preload`: no thread,
+no session, no output), so every child inherits the validated file instead of parsing it
+again (formats.topology keeps the last one it loaded and hands it out for the same bytes).
 """
 
 from __future__ import annotations
