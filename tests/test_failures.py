@@ -58,7 +58,7 @@ def launch_alongside(body, stop: threading.Event, tmp_path: Path, t_end: str, ru
     worker.start()
     try:
         return launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                      "--listen", endpoint)
+                      "--listen", endpoint, "--insecure")
     finally:
         stop.set()
         worker.join(timeout=120)
@@ -341,7 +341,8 @@ def test_a_second_run_with_the_same_run_id_is_refused(tmp_path):
     run_id = f"twice-{os.getpid()}"
     endpoint = free_loopback_endpoint()
     first = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--run-id",
-                              run_id, "--listen", endpoint, "--quiet", "--t-end", "30"],
+                              run_id, "--listen", endpoint, "--insecure", "--quiet",
+                              "--t-end", "30"],
                              stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     try:
         # The first run's agents are present on the network (not: their processes exist).
@@ -367,6 +368,7 @@ def test_listen_on_a_port_in_use_is_refused_before_anything_starts():
         busy.bind(("127.0.0.1", 0))
         busy.listen()
         port = busy.getsockname()[1]
-        result = agentd("launch", FIRST, "--listen", f"tcp/127.0.0.1:{port}", timeout=60)
+        result = agentd("launch", FIRST, "--listen", f"tcp/127.0.0.1:{port}", "--insecure",
+                        timeout=60)
     assert result.returncode == 2, result.stderr
     assert f"--listen: tcp/127.0.0.1:{port}: port in use" in result.stderr

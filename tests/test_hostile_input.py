@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import asyncio
 import copy
+import json
 import os
 import time
 
@@ -139,14 +140,16 @@ def test_bad_launch_options(args, needle):
 ])
 def test_a_bad_zenoh_runtime_is_refused_before_anything_starts(value, needle, tmp_path):
     """ZENOH_RUNTIME replaces agentd's (placement.HANDOVER_RUNTIME) in every child: one
-    Zenoh cannot start with is one line, exit 2, before any agent (no JSON result, which
-    the launcher writes once it runs)."""
+    Zenoh cannot start with is one line, exit 2, before any agent; the JSON result says
+    so (it is written on every path)."""
     result = agentd("launch", FIRST, "--json", tmp_path / "r.json", timeout=60,
                     env={"ZENOH_RUNTIME": value})
     assert result.returncode == 2, result.stderr
     lines = result.stderr.splitlines()
     assert len(lines) == 1 and lines[0].startswith(f"error: ZENOH_RUNTIME={value!r}: "), lines
-    assert needle in lines[0] and not (tmp_path / "r.json").exists()
+    assert needle in lines[0]
+    data = json.loads((tmp_path / "r.json").read_text())
+    assert data["status"] == "bad-input" and data["reasons"] == [lines[0][len("error: "):]]
 
 
 def test_output_paths_are_checked_before_anything_starts(tmp_path):
@@ -261,6 +264,8 @@ class _Flood:
     """A subscriber's channel that never runs dry (a peer flooding the telemetry key)."""
 
     class _Sample:
+        key_expr = "agentd/r/agent/1/telemetry"
+
         class payload:                                      # as on a Zenoh sample
             @staticmethod
             def to_bytes() -> bytes:

@@ -85,7 +85,7 @@ def test_a_segment_cut_short_mid_frame_is_cut_back_to_its_whole_frames(tmp_path)
     try:
         rrd.read(str(seg))
         pytest.fail("a file cut at 60 % read whole")     # not mid-frame: pick another cut
-    except RuntimeError as exc:
+    except rrd.RecordingError as exc:
         assert rrd.cut_to_whole_frames(seg, str(exc))
     assert not rrd.cut_to_whole_frames(seg, "some other error")
     kept = rrd.read(str(seg))

@@ -125,6 +125,7 @@ def test_local_links_leave_no_socket_behind_and_tcp_gives_the_same_run(links, tm
     tmp.mkdir()
     topo = with_overrides(load(FIRST), t_end=1.0)
     result, data = launch(FIRST, tmp_path, "--t-end", "1", "--local-links", links,
+                          *(["--insecure"] if links == "tcp" else []),
                           env={"TMPDIR": str(tmp)})
     assert result.returncode == 1, result.stderr
     reference = simulate(topo)
@@ -207,7 +208,8 @@ def test_malformed_messages_are_dropped_counted_and_the_run_completes(tmp_path):
     injector.start()
     try:
         result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                              "--listen", endpoint, "--record", tmp_path / "inject.rrd")
+                              "--listen", endpoint, "--insecure",
+                              "--record", tmp_path / "inject.rrd")
     finally:
         stop.set()
         injector.join(timeout=30)

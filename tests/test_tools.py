@@ -94,7 +94,8 @@ def test_versus_runs_both_trees_and_removes_its_worktree():
     worktrees = subprocess.run(["git", "-C", str(ROOT), "worktree", "list"],
                                capture_output=True, text=True).stdout
     out = subprocess.run([sys.executable, str(ROOT / "tools" / "versus.py"), "HEAD",
-                          "--reps", "1", "--t-end", "1", "--this-args", "--local-links tcp"],
+                          "--reps", "1", "--t-end", "1",
+                          "--this-args", "--local-links tcp --insecure"],
                          capture_output=True, text=True, timeout=300)
     assert out.returncode == 0, out.stderr
     lines = out.stdout.splitlines()

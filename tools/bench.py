@@ -305,7 +305,8 @@ agents = ["3", "4"]
 """)
     run_id = f"bench-{os.getpid()}-{port}"
     sides = []
-    for host, plain in (("alpha", ["--agents", "1,2", "--listen", f"tcp/127.0.0.1:{port}"]),
+    for host, plain in (("alpha", ["--agents", "1,2", "--listen", f"tcp/127.0.0.1:{port}",
+                                   "--insecure"]),
                         ("beta", ["--agents", "3,4", "--connect", f"tcp/127.0.0.1:{port}"])):
         out = tmp / f"{host}-{secure}.json"
         extra = ["--keys", str(keydir), "--host", host] if secure else plain
@@ -500,7 +501,9 @@ def main() -> None:
         t_links = "5" if a.quick else "15"
         results["local_links"] = {"t_end": float(t_links), **{
             links: repeat(reps, lambda k=links: launch(PAPER[1], "--t-end", t_links,
-                                                       "--local-links", k))
+                                                       "--local-links", k,
+                                                       *(["--insecure"] if k == "tcp"
+                                                         else [])))
             for links in ("unix", "tcp")}}
 
         section("secure mode: TLS and access control vs plain (paper case 1)")

@@ -18,8 +18,11 @@ from agentd.core.control import Controller, Signals
 from agentd.core.plant import SimulatedPlant
 from agentd.core.rk4 import STAGES
 from agentd.core.spec import AgentSpec
-from agentd.core.trace import Tape, Untraceable, placeholders, unpacking
+from agentd.core.trace import Tape, placeholders, unpacking
 from agentd.core.vector import weighted_disagreement
+
+LAW_ERRORS = (OverflowError, ZeroDivisionError, ValueError)
+"""What a law or plant evaluated in floats raises instead of returning inf or nan."""
 
 
 class NonFiniteState(ArithmeticError):
@@ -70,10 +73,10 @@ class AgentDynamics:
             if record is not None:
                 return lambda vals: record(vals, tape.call)
             return lambda vals: tape.call_vector(phi, vals, size)
-        recorded = AgentDynamics(
-            SimulatedPlant(dataclasses.replace(
+        recorded = AgentDynamics(           # the same classes: a subclass's own laws
+            type(self.plant)(dataclasses.replace(
                 p_params, phi=recording(p_params.phi, len(p_params.theta)))),
-            Controller(dataclasses.replace(
+            type(self.controller)(dataclasses.replace(
                 c_spec, phi=recording(c_spec.phi, c_spec.n_params))),
             self.weights)
         tape.lines += [unpacking(y, "y"), unpacking(nbr_x, "nbr_x")]
@@ -137,13 +140,18 @@ class AgentIntegrator:
                 tape.lines += [unpacking(y, "y"), unpacking(k, "k")]
                 inputs.append(tape.function(f"stage_input_{s}", ["y", "k"],
                                             tape.listing(rk4.stage_input(y, k, s, dt))))
-        except (Untraceable, RecursionError):
+        except (TypeError, ArithmeticError, ValueError, RecursionError):
+            # Untraceable (a TypeError), or anything else the placeholders met that floats
+            # would not (abs() of a placeholder, math.exp of one): the laws as written.
             return plain
         return derivative, derivative_k, combine, tuple(inputs)
 
     def stage_output(self) -> tuple[float, float]:
         """(x, v) at the current stage input; v is 0.0 for first-order agents."""
-        measured = self._measure(self._input[:self._split])
+        try:
+            measured = self._measure(self._input[:self._split])
+        except LAW_ERRORS:
+            raise NonFiniteState(self.step, self.step * self.dt) from None
         x, v = measured[0], (measured[1] if len(measured) > 1 else 0.0)
         if x - x != 0.0 or v - v != 0.0:          # inf or nan (cheaper than math.isfinite)
             raise NonFiniteState(self.step, self.step * self.dt)
@@ -158,12 +166,17 @@ class AgentIntegrator:
         the last sample at t_end); the state does not change.
         """
         stage = self.stage
-        if stage and integrate:
-            k, signals = self._derivative_k(self._input, nbr_x, nbr_v), None
-        else:
-            k, signals = self._derivative(self._input, nbr_x, nbr_v)
-            if not integrate:
-                return signals
+        try:
+            if stage and integrate:
+                k, signals = self._derivative_k(self._input, nbr_x, nbr_v), None
+            else:
+                k, signals = self._derivative(self._input, nbr_x, nbr_v)
+                if not integrate:
+                    return signals
+        except LAW_ERRORS:
+            # math raises where float arithmetic gives inf or nan (exp(1e3), a domain
+            # error): the same outcome, a state that is not a number any more.
+            raise NonFiniteState(self.step, self.step * self.dt) from None
         ks = self._k
         ks.append(k)
         stage += 1

@@ -130,7 +130,11 @@ def _build(node: ast.AST, slots: dict[str, int], functions: dict, binary: dict) 
         value = node.value
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ExpressionError(f"only numbers are allowed as constants, not {value!r}")
-        number = float(value)
+        try:
+            number = float(value)
+        except OverflowError:           # an integer literal beyond the largest float
+            raise ExpressionError(f"{_digits(value)} is too large for a float"
+                                  ) from None
         return lambda vals: number
     if isinstance(node, ast.Name):
         if node.id in slots:
@@ -167,6 +171,12 @@ def _build(node: ast.AST, slots: dict[str, int], functions: dict, binary: dict) 
             return lambda vals: fn(a0(vals))
         return lambda vals: fn(*[a(vals) for a in args])
     raise ExpressionError(f"{type(node).__name__} is not allowed: {ast.unparse(node)!r}")
+
+
+def _digits(value: int) -> str:
+    """How an integer literal too large for a float is named in a message (not echoed
+    whole: Python refuses to print one of over 4300 digits)."""
+    return f"an integer literal of about {int(value.bit_length() * math.log10(2)) + 1} digits"
 
 
 def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str = "math"

@@ -24,11 +24,24 @@ def summarize(topo: Topology, finals: Mapping[str, tuple[float, float]]) -> dict
         "omega": [float(w) for w in omega(topo.graph)],
         "spread": max(xs) - min(xs),
         "predicted": predicted,
+        "predicted_formula": predicted_formula(topo),
         "error": error,
         "max_speed": speed,
         "tolerance": s.tolerance,
         "reached": error <= s.tolerance and speed <= s.tolerance,
     }
+
+
+# The summary's label of the predicted point, padded to the table's "=" column.
+_FORMULA_LABEL = {"omega^T xbar": "omega^T xbar    ",
+                  "rho-weighted": "(rho-weighted)  "}
+
+
+def predicted_formula(topo: Topology) -> str:
+    """Which point consensus is predicted at (graph.consensus_point): omega^T xbar with a
+    common rho, else the rho-weighted sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i)."""
+    rhos = {a.controller.gains.rho for a in topo.agents}
+    return "omega^T xbar" if len(rhos) == 1 else "rho-weighted"
 
 
 def format_table(summary: dict, extra: Mapping[str, Mapping[str, object]] | None = None) -> str:
@@ -48,7 +61,8 @@ def format_table(summary: dict, extra: Mapping[str, Mapping[str, object]] | None
     lines += [
         f"omega                      = [{w}]",
         f"spread max|x_i - x_j|      = {summary['spread']:.3e}",
-        f"predicted omega^T xbar     = {summary['predicted']:.15f}",
+        f"predicted {_FORMULA_LABEL[summary.get('predicted_formula', 'omega^T xbar')]} = "
+        f"{summary['predicted']:.15f}",
         f"error max|x_i - predicted| = {summary['error']:.3e}"
         + (f"   max|v_i| = {summary['max_speed']:.3e}" if second else ""),
         f"consensus {'REACHED' if summary['reached'] else 'NOT reached'} "

@@ -104,14 +104,22 @@ def panels_for(order: int) -> list[tuple]:
     return [p for p in PANELS if order >= p[4]]
 
 
+def file_names(fmt: str) -> list[str]:
+    """Every file `plot` may write into its directory (for any order)."""
+    return [f"{p[0]}.{fmt}" for p in PANELS] + [f"graph.{fmt}", f"overview.{fmt}"]
+
+
 def plot(paths: list[str], out_dir: str | Path, fmt: str = "png") -> list[Path]:
     """Write the figures of one recording (or several, overlaid); returns the files."""
     from agentd.formats import rrd
+    return plot_recordings([(p, rrd.checked(p, rrd.read(p))) for p in paths], out_dir, fmt)
+
+
+def plot_recordings(recordings: list[tuple[str, Recording]], out_dir: str | Path,
+                    fmt: str = "png") -> list[Path]:
+    """`plot` of recordings already read: (path, recording) each."""
     plt = _pyplot()
-    runs = [(Path(p).stem, rrd.read(p)) for p in paths]
-    for path, (_, rec) in zip(paths, runs, strict=True):
-        if not rec.run:
-            raise ValueError(f"{path}: not an agentd recording (no /run facts)")
+    runs = [(Path(p).stem, rec) for p, rec in recordings]
     order = max(int(rec.run["order"]) for _, rec in runs)
     title = " vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs)
     out = Path(out_dir)

@@ -129,6 +129,13 @@ def batch_series(topo: Topology, batch: TelemetryBatch) -> list[tuple[str, np.nd
     return out
 
 
+def sim_time_ns(seconds: np.ndarray) -> np.ndarray:
+    """Sample times t = step dt as whole nanoseconds, rounded (Rerun would truncate float
+    seconds: t = 2.05 s became 2.049999999 s), so a recorded t reads back as the float
+    nearest to round(t, 9)."""
+    return np.rint(np.asarray(seconds) * 1e9).astype(np.int64).astype("timedelta64[ns]")
+
+
 def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[TelemetryBatch],
                 present: dict[str, set[int]] | None = None) -> int:
     """Write telemetry batches as columns, one `send_columns` per entity for all the
@@ -144,6 +151,7 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
         times = np.concatenate([np.frombuffer(b.columns["t"], dtype=np.float64)
                                 for b in group])
         steps = np.concatenate([np.arange(b.first, b.first + b.count) for b in group])
+        nanos = sim_time_ns(times)
         series: dict[str, list[np.ndarray]] = {}
         for b in group:
             for path, values in batch_series(topo, b):
@@ -154,7 +162,7 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
             keep = slice(None) if not have else np.array([s not in have for s in steps])
             if have and not keep.any():
                 continue
-            rec.send_columns(path, indexes=[rr.TimeColumn("sim_time", duration=times[keep]),
+            rec.send_columns(path, indexes=[rr.TimeColumn("sim_time", duration=nanos[keep]),
                                             rr.TimeColumn("step", sequence=steps[keep])],
                              columns=rr.Scalars.columns(scalars=values[keep]))
             written += len(steps[keep])

@@ -7,7 +7,8 @@ from agentd.core.graph import omega
 from agentd.core.spec import Topology
 
 SCHEMA = "agentd-result/1"
-STATUSES = ("ok", "reached", "not-reached", "completed", "failed", "interrupted")
+STATUSES = ("ok", "reached", "not-reached", "completed", "failed", "interrupted", "suspect",
+            "bad-input")
 
 
 def final(x: float, v: float, state: list[float] | None) -> dict:
@@ -34,3 +35,11 @@ def document(command: str, topo: Topology, status: str, *, reasons: list[str] | 
         "agents": agents or {},
         **extra,
     }
+
+
+def bad_input(command: str, topology: str | None, problems: list[str]) -> dict:
+    """The document of a command refused before it started (exit 2): the problems as
+    reasons; no run facts, since the topology may be what was refused."""
+    return {"schema": SCHEMA, "command": command, "status": "bad-input", "reasons": problems,
+            "run": {"topology": topology}, "omega": None, "predicted": None,
+            "summary": None, "final_state": {}, "agents": {}}

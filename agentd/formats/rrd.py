@@ -20,6 +20,15 @@ import numpy as np
 from rerun.chunk import RrdReader
 
 
+class RecordingError(ValueError):
+    """A file that is not a readable agentd recording; the message names it and says why."""
+
+
+# The run facts a plot or an export needs, with their types (static `/run`).
+FACTS = {"name": str, "order": int, "dt": float, "t_end": float, "agents": list,
+         "predicted": float, "omega": list}
+
+
 @dataclass
 class Recording:
     series: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
@@ -32,8 +41,11 @@ class Recording:
     @property
     def run(self) -> dict:
         """The run's facts (name, order, dt, t_end, coupling, agents, predicted, omega)."""
-        return {k: v[0][0] if len(v[0]) == 1 and k not in ("agents", "omega") else v[0]
-                for k, v in self.static.get("run", {}).items()}
+        out = {}
+        for k, v in self.static.get("run", {}).items():
+            if v and isinstance(v[0], list) and v[0]:
+                out[k] = v[0][0] if len(v[0]) == 1 and k not in ("agents", "omega") else v[0]
+        return out
 
     def steps(self, path: str) -> np.ndarray:
         return self.series[path][0]
@@ -89,9 +101,41 @@ def sources(path: str) -> list[Path]:
 
 
 def read(path: str) -> Recording:
+    """The recording at `path` (or its segments); RecordingError if it cannot be read (not
+    an RRD file, cut short or damaged beyond its whole frames, a directory)."""
     files = sources(path)
     if not files:
         raise FileNotFoundError(path)
+    try:
+        return _read(files)
+    except (RuntimeError, OSError, ValueError, KeyError, TypeError, IndexError) as exc:
+        why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        if _CUT_SHORT.search(why):
+            why += ("; its whole frames are recovered by `rerun rrd optimize "
+                    "--continue-on-error FILE -o NEW.rrd`")
+        raise RecordingError(f"{path}: not a readable recording ({why})") from None
+
+
+def checked(path: str, rec: Recording) -> Recording:
+    """`rec` if it holds an agentd run's facts of the right types, else RecordingError (a
+    Rerun file of something else, or damage that left the facts unreadable)."""
+    facts = rec.run
+    if not facts:
+        raise RecordingError(f"{path}: not an agentd recording (no /run facts)")
+    for name, kind in FACTS.items():
+        value = facts.get(name)
+        if kind is float and isinstance(value, int) and not isinstance(value, bool):
+            continue
+        if not isinstance(value, kind) or isinstance(value, bool):
+            raise RecordingError(f"{path}: not an agentd recording (run fact {name!r} "
+                                 "missing or damaged)")
+    if any(not isinstance(a, str) for a in facts["agents"]) or len(facts["omega"]) != len(
+            facts["agents"]):
+        raise RecordingError(f"{path}: not an agentd recording (run facts damaged)")
+    return rec
+
+
+def _read(files: list[Path]) -> Recording:
     parts: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     out = Recording()
     with warnings.catch_warnings():     # a segment of a killed writer has no footer: expected
@@ -121,3 +165,49 @@ def read(path: str) -> Recording:
         out.series[entity] = (steps[order], values[order])
         out.times[entity] = nanos[order] / 1e9
     return out
+
+
+def read_isolated(path: str, timeout: float = 1800.0) -> Recording:
+    """`read` in a child process, for files of unknown origin: Rerun's decoder aborts the
+    whole process (a Rust panic) on some damaged files, which here is a RecordingError."""
+    import msgpack
+    env = {**os.environ, "RUST_BACKTRACE": "0"}
+    try:
+        done = subprocess.run([sys.executable, "-m", "agentd.formats.rrd", path],
+                              capture_output=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        raise RecordingError(f"{path}: not read within {timeout:g} s") from None
+    if done.returncode == 2:
+        lines = done.stderr.decode(errors="replace").strip().splitlines()
+        raise RecordingError(lines[-1] if lines else f"{path}: not a readable recording")
+    if done.returncode != 0:
+        raise RecordingError(f"{path}: not a readable recording (Rerun's decoder stopped on "
+                             "it: the file is damaged)")
+    data = msgpack.unpackb(done.stdout, raw=False)
+    out = Recording(static=data["static"])
+    for entity, (steps, values, times) in data["series"].items():
+        out.series[entity] = (np.frombuffer(steps, dtype=np.int64),
+                              np.frombuffer(values, dtype=np.float64))
+        out.times[entity] = np.frombuffer(times, dtype=np.float64)
+    return out
+
+
+def _serve_read(path: str) -> int:
+    """The child of read_isolated: the recording as msgpack on stdout (plain data only)."""
+    import msgpack
+    try:
+        rec = read(path)
+    except RecordingError as exc:
+        print(str(exc), file=sys.stderr)
+        return 2
+    data = {"static": rec.static,
+            "series": {e: (np.ascontiguousarray(s, dtype=np.int64).tobytes(),
+                           np.ascontiguousarray(v, dtype=np.float64).tobytes(),
+                           np.ascontiguousarray(rec.times[e], dtype=np.float64).tobytes())
+                       for e, (s, v) in rec.series.items()}}
+    sys.stdout.buffer.write(msgpack.packb(data, use_bin_type=True))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_serve_read(sys.argv[1]))

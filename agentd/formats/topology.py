@@ -15,6 +15,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from agentd.core.closed_loop import build_integrator
 from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
 from agentd.core.expr import ExpressionError, compile_expression, compile_vector
@@ -38,6 +40,7 @@ MIN_DT = 1e-9                 # below this a step is lost in the rounding of t
 MAX_T_END = 1e9               # [s]
 MAX_WEIGHT = 1e6              # edge weights; beyond, omega is numerically meaningless
 MAX_NAME = 200
+MAX_DEGREE = 64                # in-edges, and out-edges, of one agent
 
 
 @dataclass(frozen=True)
@@ -204,8 +207,9 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
                                  f"{limits.max_agents} (raise it with --max-agents)")
         raise TopologyError(c.problems)
     raw_edges = data.get("edges")
-    if isinstance(raw_edges, list) and len(raw_edges) > 64 * limits.max_agents:
-        c.fail("file", "edges", f"{len(raw_edges)} edges, more than 64 per agent allowed")
+    if isinstance(raw_edges, list) and len(raw_edges) > MAX_DEGREE * limits.max_agents:
+        c.fail("file", "edges", f"{len(raw_edges)} edges, more than {MAX_DEGREE} per agent "
+                                "allowed")
         raise TopologyError(c.problems)
     agents: list[AgentSpec] = []
     seen: set[str] = set()
@@ -232,9 +236,20 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
         raise TopologyError(c.problems)
     topo = Topology(path, name, settings, tuple(agents), graph, hosts)
     _check_initial_values(c, topo)
+    _check_predicted_point(c, topo)
     if c.problems:
         raise TopologyError(c.problems)
     return topo
+
+
+def _check_predicted_point(c: _Checker, topo: Topology) -> None:
+    """The consensus point the summary compares with must be a number: initial values near
+    the largest float (1e308) make omega^T xbar overflow."""
+    with np.errstate(all="ignore"):
+        point = topo.predicted_consensus()
+    if not math.isfinite(point):
+        c.fail("agents", "controller.xbar", f"the predicted consensus point is {point!r} "
+                                            "(initial values too large)")
 
 
 def _hosts(c: _Checker, raw: Any, ids: tuple[str, ...]) -> tuple[HostSpec, ...]:
@@ -526,7 +541,18 @@ def _edges(c: _Checker, raw: Any, ids: set[str]) -> list[Edge]:
         else:
             seen.add((source, listener))
             edges.append(Edge(listener=listener, source=source, weight=weight))
+    for agent, direction in _over_degree(edges):
+        c.fail("edges", "graph", f"agent {agent!r} has more than {MAX_DEGREE} {direction}-edges")
     return edges
+
+
+def _over_degree(edges: list[Edge]) -> list[tuple[str, str]]:
+    """(agent, "in" or "out") for every agent with more than MAX_DEGREE edges that way."""
+    counts: dict[tuple[str, str], int] = {}
+    for e in edges:
+        counts[(e.listener, "in")] = counts.get((e.listener, "in"), 0) + 1
+        counts[(e.source, "out")] = counts.get((e.source, "out"), 0) + 1
+    return sorted(k for k, n in counts.items() if n > MAX_DEGREE)
 
 
 def to_toml(data: dict) -> str:

@@ -47,6 +47,19 @@ def telemetry_wildcard(run: str) -> str:
     return f"agentd/{run}/agent/*/telemetry"
 
 
+def telemetry_sender(run: str, key: str) -> str | None:
+    """The agent whose telemetry key (or history reply key, .../history/<k>) `key` is."""
+    prefix = f"agentd/{run}/agent/"
+    if not key.startswith(prefix):
+        return None
+    parts = key[len(prefix):].split("/")
+    if len(parts) == 2 and parts[1] == "telemetry":
+        return parts[0]
+    if len(parts) == 3 and parts[1] == "history" and parts[2].isdigit():
+        return parts[0]
+    return None
+
+
 def history_key(run: str, agent: str) -> str:
     """Queryable of an agent's recent telemetry batches; batch k is replied on .../k."""
     return f"agentd/{run}/agent/{agent}/history"

@@ -41,7 +41,7 @@ from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT = 0, 3, 4, 5
+EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT, EXIT_DISK = 0, 3, 4, 5, 8
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
 WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
 RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window,
@@ -70,6 +70,11 @@ class ConflictingValues(NeighbourLost):
     pass
 
 
+class DiskFailure(RuntimeError):
+    """The run directory cannot be written (full, read-only, I/O error) while checkpoints
+    are needed for restarts: the run stops, naming it (a restart would fail the same way)."""
+
+
 @dataclass(frozen=True)
 class AgentOptions:
     run_id: str
@@ -96,7 +101,7 @@ class Agent:
         spill = (checkpoint.agent_dir(opts.run_dir, agent_id) / "telemetry.spill"
                  if opts.run_dir else None)
         self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
-                                    spill=spill)
+                                    spill=spill, on_spill_error=self._spill_failed)
         self.recovered = 0               # stage values fetched from a sender's window
         self.recovered_by_nudge = 0      # ... of those, by a nudge (the value was late)
         self.recovered_needlessly = 0    # ... by a nudge, and then also arrived as sent
@@ -340,17 +345,51 @@ class Agent:
         return got
 
     def _write_checkpoints(self) -> None:
-        """Checkpoint writer (its own thread): snapshots from the lockstep, to disk."""
+        """Checkpoint writer (its own thread): snapshots from the lockstep, to disk. A write
+        that fails (a full disk) ends checkpointing, said once: with restarts on, the run
+        stops (a restarted agent would need checkpoints it does not have); without, it goes
+        on without them."""
         directory = checkpoint.agent_dir(self.opts.run_dir, self.id)
+        failed = False
         while (item := self._checkpoints.get()) is not None:
+            if failed:
+                continue
             step, snapshot = item
-            checkpoint.write(directory, step, snapshot)
+            try:
+                checkpoint.write(directory, step, snapshot)
+            except OSError as exc:
+                failed = True
+                self._disk_failed("checkpoints", directory, exc)
+
+    def _disk_failed(self, what: str, where: object, exc: OSError) -> None:
+        """Reported as an event, which the launcher names once for all its agents."""
+        why = exc.strerror or str(exc)
+        needed = self.opts.tolerate_departures
+        emit("disk", id=self.id, text=f"cannot write {what} in {self.opts.run_dir} ({why})",
+             fatal=needed, then="the run stops (restarts need checkpoints)" if needed
+             else f"the run goes on without {what}")
+        if needed:
+            self._abort(DiskFailure(f"cannot write {what} in {where} ({why})"))
+
+    def _spill_failed(self, why: str) -> None:
+        """The telemetry spill file could not be written: memory keeps the newest batches
+        (an event, which the launcher names once for all its agents)."""
+        emit("disk", id=self.id, text=f"cannot write the telemetry spill in "
+             f"{self.opts.run_dir} ({why.rsplit(': ', 1)[-1]})", fatal=False,
+             then="the observer is served from memory (the newest batches)")
 
     def _resume(self) -> None:
         directory = checkpoint.agent_dir(self.opts.run_dir, self.id)
         snapshot, refused = checkpoint.latest(directory)
         for line in refused:
             say(f"agent {self.id}: checkpoint refused: {line}")
+        if snapshot is None and refused:
+            # Its neighbours serve only the last checkpoint interval of stage values: from
+            # t = 0 it would wait for values nobody has any more (and so would a restart).
+            emit("disk", id=self.id, text=f"no usable checkpoint in {self.opts.run_dir} "
+                 f"(every one of {len(refused)} is corrupt)", fatal=True,
+                 then="the agent cannot resume; start the run again")
+            raise DiskFailure(f"every checkpoint in {directory} is corrupt")
         if snapshot is None:
             say(f"agent {self.id}: no usable checkpoint in {directory}; starting from t = 0")
         else:
@@ -440,7 +479,10 @@ class Agent:
         with contextlib.ExitStack() as stack:
             stack.callback(self.history.close)
             if self.opts.resume:
-                self._resume()
+                try:
+                    self._resume()
+                except DiskFailure:
+                    return EXIT_DISK         # the launcher names it (the `disk` event)
             self._open(stack)
             try:
                 await self._start_barrier()
@@ -458,6 +500,8 @@ class Agent:
             except NeighbourLost as exc:
                 say(f"agent {self.id}: run failed: {exc}")
                 return EXIT_RUN_FAILED
+            except DiskFailure:
+                return EXIT_DISK             # the launcher names it (the `disk` event)
             except NonFiniteState as exc:
                 say(f"agent {self.id}: {exc}")
                 emit("non_finite", id=self.id, step=exc.step, t=exc.t)

@@ -13,9 +13,7 @@ import io
 import json
 import math
 import os
-import stat
 import sys
-import tempfile
 from collections.abc import Callable
 from pathlib import Path
 
@@ -30,6 +28,7 @@ from agentd.formats.topology import (
     load,
     with_overrides,
 )
+from agentd.runtime import paths
 from agentd.runtime.errors import InputError
 from agentd.runtime.network_checks import host_part, network, secure_network
 from agentd.runtime.placement import MESH_LIMIT, PLACEMENTS
@@ -329,36 +328,13 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
     return tuple(out)
 
 
-def _output_path(path: str | None, flag: str, args: argparse.Namespace,
-                 *, replace: bool | None = None) -> None:
-    """An output file must be new (or --force), a regular file, writable, and not one of
-    the inputs; checked before anything starts."""
-    if path is None:
-        return
-    target = Path(path).resolve()
-    inputs = [p for p in (args.topology, getattr(args, "zenoh_config", None)) if p]
-    if any(target == Path(p).resolve() for p in inputs):
-        raise InputError(f"{path}: {flag}: is an input of this run")
-    parent = target.parent
-    if not parent.is_dir():
-        raise InputError(f"{path}: {flag}: directory {parent} does not exist")
-    if not os.access(parent, os.W_OK | os.X_OK):
-        raise InputError(f"{path}: {flag}: directory {parent} is not writable")
-    try:                     # root passes os.access everywhere, /proc and read-only mounts
-        with tempfile.TemporaryFile(dir=parent):
-            pass
-    except OSError as exc:
-        raise InputError(f"{path}: {flag}: cannot create files in {parent} "
-                         f"({exc.strerror})") from None
-    if not os.path.lexists(target):
-        return
-    info = os.stat(target) if target.exists() else None
-    if info is None or not stat.S_ISREG(info.st_mode):
-        raise InputError(f"{path}: {flag}: exists and is not a regular file")
-    if not (getattr(args, "force", False) if replace is None else replace):
-        raise InputError(f"{path}: {flag}: exists (use --force to replace it)")
-    if not os.access(target, os.W_OK):
-        raise InputError(f"{path}: {flag}: not writable")
+def _inputs(args: argparse.Namespace) -> dict[str, str | None]:
+    """The files a topology command reads (an output may be none of them)."""
+    return {"topology": args.topology, "--zenoh-config": getattr(args, "zenoh_config", None)}
+
+
+def _outputs(args: argparse.Namespace, **outputs: str | None) -> None:
+    paths.check_outputs(_inputs(args), outputs, replace=getattr(args, "force", False))
 
 
 def _run_dir(args: argparse.Namespace, run_id: str) -> str:
@@ -419,13 +395,10 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
+    _outputs(args, **{"--record": args.record, "--json": args.json})
     _check_pace(args, topo)
     host_part(args, topo)
     net = network(args, launch=True)
-    _output_path(args.record, "--record", args)
-    _output_path(args.json, "--json", args)
-    if args.record and args.json and Path(args.record).resolve() == Path(args.json).resolve():
-        raise InputError("--json: the same file as --record")
     agents = _agent_subset(args, topo)
     if (agents is not None or args.expect_observer) and not args.run_id:
         raise InputError("--agents/--expect-observer: a run split across hosts needs the "
@@ -461,8 +434,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     from agentd.core.closed_loop import NonFiniteState
     from agentd.core.summary import format_table, summarize
     topo = _topology(args)
-    _output_path(args.record, "--record", args)
-    _output_path(args.json, "--json", args)
+    _outputs(args, **{"--record": args.record, "--json": args.json})
     if args.solver == "vectorised" and args.record:
         raise InputError("--record: only the reference solver records every sample")
     try:
@@ -513,13 +485,13 @@ def _error_estimate(args: argparse.Namespace, topo: Topology, traj=None) -> dict
 
 def _write_json(path: str | None, data: dict) -> None:
     if path:
-        with open(path, "w") as fh:
-            json.dump(data, fh, indent=1)
+        paths.write_text(path, json.dumps(data, indent=1), "--json")
 
 
 def cmd_check(args: argparse.Namespace) -> int:
     from agentd.core.graph import laplacian, omega
     topo = _topology(args)
+    _outputs(args, **{"--json": args.json})
     s = topo.settings
     print(f"{topo.path}: OK: {topo.name}, {len(topo.agents)} agents, {len(topo.graph.edges)} "
           f"edges, order {s.order}, dt {s.dt:g} s, t_end {s.t_end:g} s ({s.n_steps} steps)")
@@ -537,7 +509,9 @@ def cmd_check(args: argparse.Namespace) -> int:
               f"{SMALL_GRAPH} agents)")
         print(f"omega: {len(weights)} entries in [{float(min(weights))!r}, "
               f"{float(max(weights))!r}]")
-    print(f"omega^T xbar (predicted consensus point) = {topo.predicted_consensus():.15f}")
+    from agentd.core.summary import predicted_formula
+    print(f"{predicted_formula(topo)} (predicted consensus point) = "
+          f"{topo.predicted_consensus():.15f}")
     _write_json(args.json, results.document("check", topo, "ok"))
     return 0
 
@@ -562,7 +536,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
 def cmd_observer(args: argparse.Namespace) -> int:
     from agentd.runtime import observer
     topo = _topology(args)
-    _output_path(args.out, "--out", args, replace=True)   # the launcher checked it
+    paths.check_outputs(_inputs(args), {"--out": args.out}, replace=True)  # launcher checked
     opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
                                     start_timeout=args.start_timeout, resume=args.resume,
                                     isolate=args.test_observer_isolate)
@@ -570,35 +544,64 @@ def cmd_observer(args: argparse.Namespace) -> int:
 
 
 def _recording(path: str, flag: str = "RRD") -> None:
+    """A recording to read: a regular file, or, without one, its segments (each a regular
+    file); never a FIFO, a device or a directory."""
     from agentd.formats import rrd
-    if not rrd.sources(path):
+    if os.path.lexists(path):
+        paths.regular_input(path, flag)
+        return
+    found = rrd.segments(path)
+    if not found:
         raise InputError(f"{path}: {flag}: no such recording (nor its segments)")
+    for segment in found:
+        paths.regular_input(segment, flag)
+
+
+def _read_recording(path: str):
+    from agentd.formats import rrd
+    try:
+        return rrd.checked(path, rrd.read_isolated(path))   # a damaged file may abort Rerun
+    except rrd.RecordingError as exc:
+        raise InputError(str(exc)) from None
 
 
 def cmd_plot(args: argparse.Namespace) -> int:
     from agentd.formats import figures
     for path in args.recordings:
         _recording(path)
+    inputs = {f"RRD {k + 1}": p for k, p in enumerate(args.recordings)}
+    paths.output_directory(args.out_dir, "-o", inputs)
+    for name in figures.file_names(args.format):
+        paths.not_an_input(Path(args.out_dir) / name, "-o", inputs)
+    runs = [(path, _read_recording(path)) for path in args.recordings]
     try:
-        written = figures.plot(args.recordings, args.out_dir, args.format)
+        written = figures.plot_recordings(runs, args.out_dir, args.format)
     except figures.PlotUnavailable as exc:
         raise InputError(str(exc)) from None
     except ValueError as exc:
         raise InputError(str(exc)) from None
+    except OSError as exc:
+        raise paths.OutputError(f"{args.out_dir}: -o: cannot write "
+                                f"({exc.strerror or exc})") from None
     for path in written:
         print(path)
     return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:
-    from agentd.formats import export, rrd
+    from agentd.formats import export
     _recording(args.recording)
-    args.topology = args.recording                 # the input that must not be overwritten
-    _output_path(args.output, "-o", args)
+    paths.check_outputs({"RRD": args.recording}, {"-o": args.output}, replace=args.force)
+    recording = _read_recording(args.recording)
     try:
-        rows = export.write(rrd.read(args.recording), args.output, args.format)
+        rows = export.write(recording, args.output, args.format)
     except export.ExportError as exc:
         raise InputError(f"{args.recording}: {exc}") from None
+    except OSError as exc:
+        with contextlib.suppress(OSError):
+            os.unlink(args.output)
+        raise paths.OutputError(f"{args.output}: -o: cannot write "
+                                f"({exc.strerror or exc})") from None
     print(f"wrote {rows} rows to {args.output}")
     return 0
 
@@ -628,14 +631,33 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return COMMANDS[args.command](args)
     except TopologyError as exc:
-        for problem in exc.problems:
-            print(f"error: {printable(problem)}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        problems = exc.problems
     except (InputError, ZenohConfigError) as exc:   # the latter: a child's own session
-        print(f"error: {printable(str(exc))}", file=sys.stderr)
-        return EXIT_BAD_INPUT
+        problems = [str(exc)]
     except BrokenPipeError:
         # The reader went away (`agentd simulate ... | head`): stop quietly.
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
         return 0
+    for problem in problems:
+        print(f"error: {printable(problem)}", file=sys.stderr)
+    _bad_input_json(args, problems)
+    return EXIT_BAD_INPUT
+
+
+def _bad_input_json(args: argparse.Namespace, problems: list[str]) -> None:
+    """`launch --json F` writes F on every path, a refusal included, unless F itself is
+    what was refused (not writable, an input or the --record file, an existing file
+    without --force)."""
+    path = getattr(args, "json", None)
+    if args.command != "launch" or not path:
+        return
+    try:
+        paths.not_an_input(path, "--json", _inputs(args))
+        if getattr(args, "record", None) and paths.same_file(path, args.record):
+            return
+        paths.writable_file(path, "--json", replace=getattr(args, "force", False))
+        paths.write_text(path, json.dumps(results.bad_input("launch", args.topology,
+                                                            problems), indent=1), "--json")
+    except InputError:
+        return

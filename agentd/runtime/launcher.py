@@ -41,6 +41,7 @@ from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.lifecycle import PARENT_ENV, say, show
+from agentd.runtime.observer import EXIT_SUSPECT as EXIT_RECORDING_SUSPECT
 from agentd.runtime.placement import (
     MESH_LIMIT,
     child_environment,
@@ -58,8 +59,8 @@ OBSERVER_GRACE_S = 20.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
 # Exit codes a restart cannot mend: bad input, nobody at the start barrier, the end not
-# confirmed (its neighbours or the observer are gone).
-NOT_RESTARTED = (2, 3, 5)
+# confirmed (its neighbours or the observer are gone), a run directory it cannot write.
+NOT_RESTARTED = (2, 3, 5, 8)
 HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed, once it
                               # has spoken; before its first line it has start_timeout (a
                               # restarted observer reads the recording so far first)
@@ -120,6 +121,7 @@ class Launcher:
         self.children: list[Child] = []
         self.failed: list[tuple[str, int]] = []
         self.silent: list[str] = []              # children silent when the run failed
+        self.disk: dict[str, list[str]] = {}     # run directory problems -> who had them
         self.interrupted = False
         self._stop = asyncio.Event()
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
@@ -183,6 +185,8 @@ class Launcher:
                 continue
             if event.get("event") == "progress":
                 child.step = event["step"]
+            elif event.get("event") == "disk":
+                self._note_disk(event)
             else:
                 event["launcher_s"] = time.perf_counter() - self.t0   # when it arrived
                 child.events.append(event)
@@ -195,7 +199,8 @@ class Launcher:
         while True:
             await asyncio.gather(self._read_events(child), self._relay_stderr(child))
             code = await child.proc.wait()
-            if code == 0 or self._stop.is_set() or not self._may_restart(child, code):
+            if (code in (0, EXIT_RECORDING_SUSPECT) or self._stop.is_set()
+                    or not self._may_restart(child, code)):
                 break
             child.restarts += 1
             self._say(f"launcher: {child.name} {_ended(code)}; restarting it "
@@ -207,6 +212,8 @@ class Launcher:
             child.proc = await self._start(cmd)
         if code == 0 or self._stop.is_set():
             return
+        if code == EXIT_RECORDING_SUSPECT and child.name == "observer":
+            return                    # complete, and reported in _report (status suspect)
         self.failed.append((child.name, code))
         self._note_silent()
         if code == EXIT_START_TIMEOUT:
@@ -217,6 +224,24 @@ class Launcher:
         else:
             self._say(f"launcher: {child.name} exited with code {code}; stopping the run")
         self._stop.set()
+
+    def _note_disk(self, event: dict) -> None:
+        """A child could not use the run directory or the recording (a full disk, corrupt
+        checkpoints): named once per problem, with every child it happened to (a full disk
+        hits them all)."""
+        text = str(event.get("text"))
+        if text not in self.disk:
+            self.disk[text] = []
+            self._say(f"launcher: {text}; {event.get('then')}")
+        self.disk[text].append(str(event.get("id")))
+
+    def _disk_reasons(self) -> list[str]:
+        def who(ids: list[str]) -> str:
+            agents = sorted(set(ids) - {"observer"})
+            names = ([f"agent{'s' if len(agents) > 1 else ''} {', '.join(agents)}"] if agents
+                     else []) + (["the observer"] if "observer" in ids else [])
+            return " and ".join(names)
+        return [f"{text}: {who(ids)}" for text, ids in self.disk.items()]
 
     def _note_silent(self) -> None:
         """When the first child fails: the running children that have been silent for
@@ -488,7 +513,9 @@ class Launcher:
             reasons = [f"agent {e['id']}: state became non-finite at step {e['step']} "
                        f"(t = {e['t']:.6g} s)" for c in self.children for e in c.events
                        if e.get("event") == "non_finite"]
+            reasons = self._disk_reasons() + reasons
             reasons += [f"{n} exited with code {c}" for n, c in self.failed] + self.silent
+            reasons += self._suspect(results.get("observer"))
             self._say(f"launcher: run failed: {reasons[0] if reasons else names}")
             if any(c == EXIT_START_TIMEOUT for _, c in self.failed):
                 self._say(self._where_we_looked())
@@ -524,14 +551,31 @@ class Launcher:
             show(f"recorded {observer['scalars']} scalars to {observer['path']}")
         reached = summary is None or summary["reached"]
         status = "reached" if summary and reached else "not-reached" if summary else "completed"
+        suspect = self._suspect(observer)
+        if suspect:
+            status = "suspect"
+            for reason in suspect:
+                self._say(f"launcher: {reason}")
         estimate = self.opts.error_estimate() if self.opts.error_estimate else None
         final_state = {i: results_doc.final(*finals[i], results[i]["state"] if i in results
                                             else None) for i in finals}
         self._write_json({"status": status, **base, "summary": summary,
                           "final_state": final_state, "error_estimate": estimate,
+                          "reasons": suspect, "warnings": self._disk_reasons(),
                           "launcher_cpu_s": time.process_time(),
                           "startup_s": self._startup_s(), "spawned_s": self.spawned_s})
+        if suspect:
+            return EXIT_CHILD_FAILED
         return EXIT_REACHED if reached else EXIT_NOT_REACHED
+
+    def _suspect(self, observer: dict | None) -> list[str]:
+        """The observer's conflicts (telemetry batches that differed from recorded ones:
+        somebody else published on an agent's key) as reasons; none: []."""
+        conflicts = (observer or {}).get("conflicts") or {}
+        size = self.topo.settings.telemetry_batch
+        return [f"recording suspect: agent {a}: {len(ks)} telemetry batches differ from the "
+                f"recorded ones (steps {ks[0] * size}-{ks[-1] * size + size - 1}); another "
+                "process published on its key" for a, ks in sorted(conflicts.items()) if ks]
 
     def _write_json(self, data: dict) -> None:
         if not self.opts.json_path:

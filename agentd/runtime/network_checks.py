@@ -88,7 +88,9 @@ def runtime_check() -> None:
 
 def check_listen(endpoint: str) -> None:
     """A tcp/udp --listen endpoint must be bindable here: not in use, an address of this
-    host (checked by binding it for a moment, on the address given only)."""
+    host (checked by binding it for a moment, on the address given only). TCP is bound with
+    SO_REUSEADDR, as Zenoh binds its listeners: a connection of an earlier run still in
+    TIME_WAIT on the port does not count, only a live listener does."""
     proto, _, rest = endpoint.partition("/")
     if proto not in ("tcp", "udp", "tls", "quic"):
         return
@@ -99,6 +101,8 @@ def check_listen(endpoint: str) -> None:
     family = socket.AF_INET6 if ":" in host else socket.AF_INET
     kind = socket.SOCK_DGRAM if proto in ("udp", "quic") else socket.SOCK_STREAM
     with socket.socket(family, kind) as sock:
+        if kind == socket.SOCK_STREAM:
+            sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
         try:
             sock.bind((host, int(port)))
         except OSError as exc:
@@ -197,14 +201,35 @@ def secure_network(args: argparse.Namespace, topo: Topology, net: NetworkOptions
 
 
 def insecure_check(args: argparse.Namespace, net: NetworkOptions) -> None:
+    """Refuse what lets others into the run without --keys, unless --insecure (then warn):
+    endpoints beyond this machine, multicast, a Zenoh config of the user's; and TCP
+    listeners on loopback (`--listen tcp/127.0.0.1:P`, `--local-links tcp`), which every
+    local user can connect to (the default Unix sockets are in a 0700 directory)."""
+    if args.keys:
+        return
     beyond = [e for e in net.listen + net.connect if beyond_loopback(e)]
     reasons = beyond + (["--multicast"] if net.multicast else []) \
         + ([f"--zenoh-config {net.config_file}"] if net.config_file else [])
-    if not reasons or args.keys:
+    local = [e for e in net.listen if e not in beyond and _ip_endpoint(e)]
+    local += ["--local-links tcp"] if getattr(args, "local_links", "unix") == "tcp" else []
+    if not reasons and not local:
         return
     if not args.insecure:
-        raise InputError(f"{', '.join(reasons)}: reaches beyond this machine without "
-                         f"authentication; give --keys DIR --host NAME (README, "
-                         f"\"Security\"), or --insecure to allow anyone on the network in")
-    print(f"warning: --insecure: {', '.join(reasons)}: any host that reaches these "
-          f"endpoints can join, read and steer this run", file=sys.stderr)
+        if reasons:
+            raise InputError(f"{', '.join(reasons)}: reaches beyond this machine without "
+                             f"authentication; give --keys DIR --host NAME (README, "
+                             f"\"Security\"), or --insecure to allow anyone on the network "
+                             "in")
+        raise InputError(f"{', '.join(local)}: a TCP listener on loopback lets every local "
+                         "user join this run; give --keys DIR --host NAME (README, "
+                         "\"Security\"), or --insecure to allow them in")
+    if reasons:
+        print(f"warning: --insecure: {', '.join(reasons)}: any host that reaches these "
+              f"endpoints can join, read and steer this run", file=sys.stderr)
+    if local:
+        print(f"warning: --insecure: {', '.join(local)}: any local user can join, read and "
+              "steer this run", file=sys.stderr)
+
+
+def _ip_endpoint(endpoint: str) -> bool:
+    return endpoint.partition("/")[0] in ("tcp", "udp", "tls", "quic", "ws")

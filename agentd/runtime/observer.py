@@ -16,20 +16,23 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import errno
 import math
+import os
 import time
 from dataclasses import dataclass, field
 
 import zenoh
 
-from agentd.core.samples import TelemetryBatch, batch_count, batch_index
+from agentd.core import telemetry_check
+from agentd.core.samples import TelemetryBatch, batch_count
 from agentd.core.spec import Topology
 from agentd.formats import wire
 from agentd.runtime.lifecycle import emit, run_process, say
 from agentd.runtime.presence import Presence, wait_until
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-EXIT_OK, EXIT_INCOMPLETE = 0, 6
+EXIT_OK, EXIT_INCOMPLETE, EXIT_SUSPECT, EXIT_UNWRITABLE = 0, 6, 7, 8
 RING_CAPACITY = 4096          # telemetry batches held between two polls
 ASK_AGAIN_S = 1.0             # how often missing batches are asked for
 MERGE_TIMEOUT_S = 120.0
@@ -38,6 +41,10 @@ GONE_AFTER_S = 12.0           # an agent absent this long has left (Zenoh's leas
 REJOIN_AFTER_S = 4.0          # an agent absent this long: rejoin (at most this often)
 DRAIN_BUDGET_S = 0.2          # recording per tick, at most (the tick also beats every 0.5 s)
 FLUSH_TIMEOUT_S = 1.0         # a periodic flush waits this long at most (the data stays queued)
+
+
+class RecordingUnwritable(RuntimeError):
+    """The recording cannot be written (Rerun's file writer stopped: a full disk)."""
 
 
 @dataclass(frozen=True)
@@ -55,6 +62,8 @@ class ObserverOptions:
 @dataclass
 class AgentRecord:
     batches: set[int] = field(default_factory=set)
+    digests: dict[int, bytes] = field(default_factory=dict)   # of the batches recorded
+    conflicts: set[int] = field(default_factory=set)           # batches that differed
     final_state: dict | None = None
     dropped: int = 0
     confirmed: bool = False
@@ -68,6 +77,8 @@ class Observer:
         self.expected = batch_count(s.n_steps, s.telemetry_batch)
         self.agents = {a.id: AgentRecord() for a in topo.agents}
         self.bad_messages = 0
+        self.refused = dict.fromkeys(telemetry_check.REFUSALS, 0)
+        self._n_params = {a.id: a.controller.n_params for a in topo.agents}
         self.scalars = 0
         self.tokens: list = []
         self.asked = 0
@@ -79,22 +90,33 @@ class Observer:
         self._last_join = 0.0
         self.rejoins = 0
 
-    def _accept(self, payload: bytes) -> TelemetryBatch | None:
-        """A telemetry batch to record, or None (bad, or a duplicate: a replay raced the
-        original); counts it as received."""
+    def _accept(self, payload: bytes, key: str) -> TelemetryBatch | None:
+        """A telemetry batch to record, or None: refused (malformed, or not a batch this
+        run's agent could have sent; counted by reason), or a second copy of a recorded
+        batch (a replay raced the original). A second batch for recorded steps that
+        differs from the recorded one is a conflict: counted, never recorded."""
         try:
             batch = wire.decode_telemetry(payload)
         except wire.WireError:
-            self.bad_messages += 1
-            return None
-        rec = self.agents.get(batch.agent)
-        k = batch_index(batch.first, self.topo.settings.telemetry_batch)
-        if rec is None or k is None or k >= self.expected:
-            self.bad_messages += 1
-            return None
+            return self._refuse("malformed")
+        s = self.topo.settings
+        sender = wire.telemetry_sender(self.opts.run_id, key)
+        why = telemetry_check.inconsistency(batch, sender, self._n_params.get(sender),
+                                            s.n_steps, s.telemetry_batch, s.dt)
+        if why is not None:
+            return self._refuse(why)
+        rec = self.agents[batch.agent]
+        k = batch.first // s.telemetry_batch
+        digest = telemetry_check.batch_digest(batch, s.order)
         if k in rec.batches:
+            if rec.digests.get(k, digest) != digest and k not in rec.conflicts:
+                rec.conflicts.add(k)
+                say(f"observer: agent {batch.agent}: a different telemetry batch for steps "
+                    f"{batch.first}-{batch.first + batch.count - 1}, already recorded; "
+                    "the recording is suspect")
             return None
         rec.batches.add(k)
+        rec.digests[k] = digest
         rec.dropped = max(rec.dropped, batch.dropped)
         if batch.final:
             c = batch.columns
@@ -102,12 +124,19 @@ class Observer:
                                "theta_hat": list(batch.theta_hat[-batch.n_params:])}
         return batch
 
+    def _refuse(self, reason: str) -> None:
+        self.bad_messages += 1
+        self.refused[reason] += 1
+
     def _record(self, batches: list[TelemetryBatch]) -> None:
         """Write the batches of one drain together (one call per entity), then confirm
         the agents whose every batch is now in the recording."""
         if batches:
-            self.scalars += self._layout.log_batches(self.rec, self.topo, batches,
-                                                     self.present)
+            try:
+                self.scalars += self._layout.log_batches(self.rec, self.topo, batches,
+                                                         self.present)
+            except RuntimeError as exc:          # Rerun's file writer has stopped
+                raise RecordingUnwritable(self._why_unwritable(exc)) from None
             for agent_id in {b.agent for b in batches}:
                 self._confirm(agent_id)
 
@@ -158,8 +187,8 @@ class Observer:
             try:
                 while (time.monotonic() < budget_end
                        and (reply := replies.try_recv()) is not None):
-                    if reply.ok is not None and (
-                            batch := self._accept(reply.ok.payload.to_bytes())) is not None:
+                    if reply.ok is not None and (batch := self._accept(
+                            reply.ok.payload.to_bytes(), str(reply.ok.key_expr))) is not None:
                         into.append(batch)
             except zenoh.ZError:             # the query is over and its channel gone
                 continue
@@ -179,7 +208,8 @@ class Observer:
             if (sample := self.telemetry.try_recv()) is None:
                 self._backlog = False
                 break
-            if (batch := self._accept(sample.payload.to_bytes())) is not None:
+            if (batch := self._accept(sample.payload.to_bytes(),
+                                      str(sample.key_expr))) is not None:
                 batches.append(batch)
         self._take_replies(until, batches)
         self._record(batches)
@@ -196,7 +226,10 @@ class Observer:
                                                          for r in self.agents.values()))
                 next_beat = now + 0.5
             if now >= next_flush:                # short: a slow disk must not look hung
-                self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                try:
+                    self.rec.flush(timeout_sec=FLUSH_TIMEOUT_S)
+                except RuntimeError as exc:      # Rerun's file writer has stopped
+                    raise RecordingUnwritable(self._why_unwritable(exc)) from None
                 next_flush = now + self.opts.flush_interval
             if now >= next_ask:
                 self._ask_again()
@@ -287,6 +320,7 @@ class Observer:
 
     async def run(self) -> int:
         t0 = time.perf_counter()
+        unwritable: str | None = None
         try:
             with contextlib.ExitStack() as stack:
                 # The recording is open (Rerun imported) before we are alive, so the
@@ -299,23 +333,58 @@ class Observer:
                 stack.callback(self._leave)
                 for agent_id in self.agents:        # complete in earlier segments already
                     self._confirm(agent_id)
-                async with asyncio.TaskGroup() as tg:
-                    ticker = tg.create_task(self._tick())
-                    try:
-                        await self._observe()
-                    finally:
-                        ticker.cancel()
+                try:
+                    async with asyncio.TaskGroup() as tg:
+                        ticker = tg.create_task(self._tick())
+                        try:
+                            await self._observe()
+                        finally:
+                            ticker.cancel()
+                except BaseExceptionGroup as group:
+                    raise group.exceptions[0] from None
                 self._drain(budget_s=math.inf)     # the last of it, however long
+        except RecordingUnwritable as exc:
+            unwritable = str(exc)
         finally:
             if self.rec is not None:
-                self.rec.flush()
-                self.rec.disconnect()
-                self._merge_segments()
+                try:
+                    self.rec.flush()
+                    self.rec.disconnect()
+                except RuntimeError as exc:
+                    unwritable = unwritable or self._why_unwritable(exc)
+                if unwritable is None:
+                    self._merge_segments()
             self._report(time.perf_counter() - t0)
+        if unwritable is not None:
+            emit("disk", id="observer", text=f"cannot write the recording {self.opts.path} "
+                 f"({unwritable})", fatal=True, then="the run stops")
+            return EXIT_UNWRITABLE
         complete = all(r.confirmed for r in self.agents.values())
         if not complete:
             say(f"observer: recording incomplete: {self._missing()}")
-        return EXIT_OK if complete else EXIT_INCOMPLETE
+            return EXIT_INCOMPLETE
+        if self._conflicts():
+            say(f"observer: recording suspect: {self._conflict_text()}")
+            return EXIT_SUSPECT
+        return EXIT_OK
+
+    def _why_unwritable(self, exc: RuntimeError) -> str:
+        """Why Rerun's file writer stopped: its own error names it only in its log, so a
+        full file system is recognised by its free space."""
+        where = os.path.dirname(os.path.abspath(self.opts.path))
+        with contextlib.suppress(OSError):
+            if os.statvfs(where).f_bavail == 0:
+                return os.strerror(errno.ENOSPC)
+        return f"Rerun: {exc}"
+
+    def _conflicts(self) -> dict[str, list[int]]:
+        return {a: sorted(r.conflicts) for a, r in self.agents.items() if r.conflicts}
+
+    def _conflict_text(self) -> str:
+        size = self.topo.settings.telemetry_batch
+        return "; ".join(f"agent {a}: {len(ks)} telemetry batches differ from the recorded "
+                         f"ones (steps {ks[0] * size}-{ks[-1] * size + size - 1})"
+                         for a, ks in self._conflicts().items())
 
     def _open_recording(self) -> None:
         from agentd.formats import recording  # imports Rerun (see run())
@@ -331,6 +400,7 @@ class Observer:
         path = self.opts.path
         earlier = rrd.segments(path)
         self.present: dict[str, set[int]] = {}
+        recorded: dict[str, list] = {}     # entity -> (steps, values) of each segment
         if not self.opts.resume:
             for old in earlier:
                 old.unlink()
@@ -347,17 +417,21 @@ class Observer:
                     say(f"observer: segment {seg} unreadable ({exc}); its rows are fetched "
                         "again")
                     continue
-            for entity, (steps, _) in got.series.items():
+            for entity, (steps, values) in got.series.items():
                 self.present.setdefault(entity, set()).update(steps.tolist())
+                recorded.setdefault(entity, []).append((steps, values))
         size = self.topo.settings.telemetry_batch
         n_steps = self.topo.settings.n_steps
         for agent_id, rec in self.agents.items():
-            entities = [*self._layout.signal_paths(self.topo, agent_id),
-                        f"dropped/{agent_id}"]
+            signals = self._layout.signal_paths(self.topo, agent_id)
+            entities = [*signals, f"dropped/{agent_id}"]
+            series = {e: _by_step(recorded.get(e, [])) for e in signals}
             for k in range(self.expected):
                 wanted = range(k * size, min((k + 1) * size, n_steps + 1))
                 if all(self.present.get(e, set()).issuperset(wanted) for e in entities):
                     rec.batches.add(k)
+                    rec.digests[k] = telemetry_check.digest(
+                        _values_at(*series[e], wanted).tobytes() for e in signals)
         return f"{path}.part{len(earlier)}" if earlier else f"{path}.part0"
 
     def _merge_segments(self) -> None:
@@ -374,10 +448,29 @@ class Observer:
 
     def _report(self, wall: float) -> None:
         emit("recorded", path=self.opts.path, scalars=self.scalars, wall_s=wall,
-             bad_messages=self.bad_messages, missing_batches=self._missing(),
+             bad_messages=self.bad_messages, refused=self.refused,
+             conflicts=self._conflicts(), missing_batches=self._missing(),
              requests=self.asked, rejoins=self.rejoins,
              agents={a: {"final": r.final_state, "dropped": r.dropped,
                          "batches": len(r.batches)} for a, r in self.agents.items()})
+
+
+def _by_step(parts: list) -> tuple:
+    """One entity's (steps, values) from the segments, sorted by step, each step once."""
+    import numpy as np
+    if not parts:
+        return np.empty(0, dtype=np.int64), np.empty(0)
+    steps = np.concatenate([p[0] for p in parts])
+    values = np.concatenate([p[1] for p in parts])
+    steps, first = np.unique(steps, return_index=True)
+    return steps, values[first]
+
+
+def _values_at(steps, values, wanted: range):
+    """The values at the steps of `wanted` (all present: checked by the caller)."""
+    import numpy as np
+    return np.ascontiguousarray(values[np.searchsorted(steps, wanted.start):][:len(wanted)],
+                                dtype=np.float64)
 
 
 def main(topo: Topology, opts: ObserverOptions, net: NetworkOptions) -> int:

@@ -1,0 +1,70 @@
+"""Which telemetry batches are consistent with the run, and a batch's content digest.
+
+The observer records a batch only if it is one an agent of this run could have sent: the
+sender named in the batch is the agent whose key it came on; it starts on a batch boundary
+inside the run; it holds exactly the samples of that batch (batch k: steps k*size ..
+min((k+1)*size, n_steps + 1) - 1), the agent's number of estimates, the `final` flag only
+in the run's last batch, and the times t_n = n dt of its steps. A second batch for steps
+already recorded must be the same batch (same digest): one that differs is a conflict, a
+sign that somebody else published on the agent's key.
+"""
+
+from __future__ import annotations
+
+import hashlib
+from array import array
+from collections.abc import Iterable
+
+from agentd.core.control import signals_of
+from agentd.core.samples import TelemetryBatch, batch_count
+
+# Why a batch was not recorded: a fixed set (the counters a sender can never extend).
+REFUSALS = ("malformed", "wrong sender", "unknown agent", "not a batch boundary",
+            "beyond the run", "wrong size", "wrong estimates", "wrong final flag",
+            "wrong times")
+
+
+def inconsistency(batch: TelemetryBatch, key_agent: str | None, n_params: int | None,
+                  n_steps: int, size: int, dt: float) -> str | None:
+    """Why `batch` cannot be a batch of this run's agent `key_agent` (the agent whose key it
+    arrived on; n_params None: no such agent), or None if it can be."""
+    if key_agent is None or batch.agent != key_agent:
+        return "wrong sender"
+    if n_params is None:
+        return "unknown agent"
+    if batch.first % size:
+        return "not a batch boundary"
+    k = batch.first // size
+    last = batch_count(n_steps, size) - 1
+    if k > last:
+        return "beyond the run"
+    if batch.count != min(size, n_steps + 1 - batch.first):
+        return "wrong size"
+    if batch.n_params != n_params:
+        return "wrong estimates"
+    if batch.final != (k == last):
+        return "wrong final flag"
+    times = batch.columns["t"]
+    first = batch.first
+    if any(t != (first + n) * dt for n, t in enumerate(times)):
+        return "wrong times"
+    return None
+
+
+def digest(columns: Iterable[bytes]) -> bytes:
+    """The digest of a batch's recorded values, column by column (`batch_digest`)."""
+    h = hashlib.blake2b(digest_size=16)
+    for raw in columns:
+        h.update(len(raw).to_bytes(8, "little"))
+        h.update(raw)
+    return h.digest()
+
+
+def batch_digest(batch: TelemetryBatch, order: int) -> bytes:
+    """The digest of what the recording holds of `batch`: every signal of the run's order,
+    then each estimate, as float64 (the count of dropped messages is not part of it: a
+    restarted agent's count differs while its samples are the same)."""
+    columns = [batch.columns[sig.name].tobytes() for sig in signals_of(order)]
+    n = batch.n_params
+    columns += [array("d", batch.theta_hat[k::n]).tobytes() for k in range(n)] if n else []
+    return digest(columns)
