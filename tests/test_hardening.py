@@ -168,6 +168,35 @@ KINDS = ["truncated", "empty", "garbage", "all-zero", "directory", "fifo",
          *(f"bit-flipped-{k}" for k in range(1, 8))]
 
 
+def test_random_bit_flips_are_refused_or_read_exactly(tmp_path, recording):
+    """40 seeded single-bit flips anywhere in a recording: each is refused (a one-line
+    RecordingError, also where Rerun's decoder would abort the process) or reads every
+    number exactly as recorded (a flip in a series' colour); never a different value."""
+    import random
+    good_bytes = recording.read_bytes()
+    good = rrd.read(str(recording))
+    rng = random.Random(30)
+    outcomes = {"refused": 0, "exact": 0}
+    for k in range(40):
+        data = bytearray(good_bytes)
+        data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
+        path = tmp_path / f"flip{k}.rrd"
+        path.write_bytes(bytes(data))
+        try:
+            read = rrd.read_isolated(str(path))
+        except rrd.RecordingError as exc:
+            assert str(path) in str(exc) and "\n" not in str(exc)
+            outcomes["refused"] += 1
+            continue
+        assert read.run == good.run and read.series.keys() == good.series.keys()
+        for entity, (steps, values) in good.series.items():
+            assert np.array_equal(read.series[entity][0], steps), (k, entity)
+            assert np.array_equal(read.series[entity][1], values), (k, entity)
+            assert np.array_equal(read.times[entity], good.times[entity]), (k, entity)
+        outcomes["exact"] += 1
+    assert outcomes["refused"] > 20, outcomes
+
+
 @pytest.mark.parametrize("kind", KINDS)
 @pytest.mark.parametrize("command", ["plot", "export"])
 def test_a_bad_recording_is_one_line_and_exit_2(kind, command, tmp_path, recording, capsys):
@@ -189,7 +218,15 @@ def test_a_bad_recording_is_one_line_and_exit_2(kind, command, tmp_path, recordi
     captured = capsys.readouterr()
     assert "Traceback" not in captured.err, captured.err
     if kind.startswith("bit-flipped") and outcome["code"] == 0:
-        return        # a flip in values that Rerun's format does not checksum (README)
+        # Only a flip in what the recording's digests do not cover (a series' colour)
+        # may read: then every number reads as recorded.
+        good, read = rrd.read(str(recording)), rrd.read_isolated(str(path))
+        assert read.run == good.run and read.series.keys() == good.series.keys()
+        for entity, (steps, values) in good.series.items():
+            assert np.array_equal(read.series[entity][0], steps), entity
+            assert np.array_equal(read.series[entity][1], values), entity
+            assert np.array_equal(read.times[entity], good.times[entity]), entity
+        return
     lines = captured.err.splitlines()
     assert outcome["code"] == 2 and len(lines) == 1 and str(path) in lines[0], captured.err
 

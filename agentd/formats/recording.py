@@ -4,6 +4,7 @@ columnar writes of telemetry batches. Used by the observer and by `agentd simula
 Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
   /x/<id> /v/<id> /z/<id> /s/<id> /theta_hat/<id>[/<k>] /zeta/<id> /N_zeta/<id> /u/<id>
   /dropped/<id>  malformed wire messages the agent has dropped so far
+  /digest/<id>   each telemetry batch's digest and length, at its first step (rrd.read checks)
   /graph         GraphNodes + GraphEdges (directed, information flow j -> i when a_ij > 0)
 """
 
@@ -19,6 +20,7 @@ import rerun.blueprint as rrb
 from agentd.core.control import signals_of
 from agentd.core.samples import TelemetryBatch
 from agentd.core.spec import Topology
+from agentd.core.telemetry_check import batch_digest
 
 
 def theta_paths(agent_id: str, n_params: int) -> list[str]:
@@ -102,9 +104,19 @@ def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream
                                               for a in angles]), static=True)
     rec.log("graph", rr.GraphEdges([(e.source, e.listener) for e in topo.graph.edges],
                                    graph_type="directed"), static=True)
-    rec.log("run", rr.AnyValues(**run_facts(topo)), static=True)
+    facts = run_facts(topo)
+    rec.log("run", rr.AnyValues(**facts), static=True)
+    rec.log("digest/run", rr.AnyValues(blake2b=facts_digest(facts)), static=True)
     _style_series(rec, topo)
     return rec
+
+
+def facts_digest(facts: dict) -> str:
+    """The digest of the run facts as JSON (rrd.read checks it against what it reads)."""
+    import hashlib
+    import json
+    return hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
+                           digest_size=16).hexdigest()
 
 
 def run_facts(topo: Topology) -> dict:
@@ -166,7 +178,23 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
                                             rr.TimeColumn("step", sequence=steps[keep])],
                              columns=rr.Scalars.columns(scalars=values[keep]))
             written += len(steps[keep])
+        _log_digests(rec, topo, group)
     return written
+
+
+def _log_digests(rec: rr.RecordingStream, topo: Topology,
+                 group: list[TelemetryBatch]) -> None:
+    """Each batch's digest (telemetry_check.batch_digest) and length, at its first step on
+    `/digest/<id>`: agentd.formats.rrd.read checks the values against them, so a file
+    damaged where Rerun's format has no checksum is refused instead of misread."""
+    firsts = np.array([b.first for b in group], dtype=np.int64)
+    times = sim_time_ns(np.array([b.columns["t"][0] for b in group]))
+    rec.send_columns(f"digest/{group[0].agent}",
+                     indexes=[rr.TimeColumn("sim_time", duration=times),
+                              rr.TimeColumn("step", sequence=firsts)],
+                     columns=rr.AnyValues.columns(
+                         blake2b=[batch_digest(b, topo.settings.order).hex() for b in group],
+                         count=[b.count for b in group]))
 
 
 def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch,

@@ -37,6 +37,8 @@ class Recording:
     """entity path -> column name -> values, for static data such as the graph."""
     times: dict[str, np.ndarray] = field(default_factory=dict)
     """entity path -> sim_time in seconds (recorded as whole nanoseconds), by step."""
+    digests: dict[str, dict[int, tuple[str, int]]] = field(default_factory=dict)
+    """agent id -> first step of a batch -> (its digest, its number of steps)."""
 
     @property
     def run(self) -> dict:
@@ -107,13 +109,66 @@ def read(path: str) -> Recording:
     if not files:
         raise FileNotFoundError(path)
     try:
-        return _read(files)
+        rec = _read(files)
     except (RuntimeError, OSError, ValueError, KeyError, TypeError, IndexError) as exc:
         why = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         if _CUT_SHORT.search(why):
             why += ("; its whole frames are recovered by `rerun rrd optimize "
                     "--continue-on-error FILE -o NEW.rrd`")
         raise RecordingError(f"{path}: not a readable recording ({why})") from None
+    damaged = _damaged_batch(rec)
+    if damaged is not None:
+        raise RecordingError(f"{path}: damaged: {damaged} do not match their digest")
+    return rec
+
+
+def _damaged_batch(rec: Recording) -> str | None:
+    """The first batch whose recorded values differ from its digest ("agent 3, steps
+    500-599"), or None. Batches whose rows are not all in the file (a recording cut
+    short) are not checked: what is missing is missing, never misread."""
+    from agentd.core.control import signals_of
+    from agentd.core.telemetry_check import digest
+    facts = rec.run
+    recorded = rec.static.get("digest/run", {}).get("blake2b")
+    if recorded:
+        import hashlib
+        import json
+        mine = hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
+                               digest_size=16).hexdigest()
+        if [mine] != recorded[0]:
+            return "the run facts"
+    order, dt = facts.get("order"), facts.get("dt")
+    if not isinstance(order, int) or isinstance(order, bool):
+        return None
+    for agent, batches in rec.digests.items():
+        covered = np.zeros(0, dtype=np.int64)
+        if batches:
+            covered = np.concatenate([np.arange(f, f + n) for f, (_, n) in batches.items()])
+        for entity in (e for e in rec.series if e.endswith(f"/{agent}")
+                       or f"/{agent}/" in e):
+            steps = rec.series[entity][0]
+            if (len(np.unique(steps)) != len(steps) or not np.isin(steps, covered).all()
+                    or (isinstance(dt, float) and not np.array_equal(
+                        np.rint(rec.times[entity] * 1e9), np.rint(steps * dt * 1e9)))):
+                return f"agent {agent}'s steps or times ({entity}),"
+        thetas = sorted((p for p in rec.series if p == f"theta_hat/{agent}"
+                         or p.startswith(f"theta_hat/{agent}/")),
+                        key=lambda p: int(p.rsplit("/", 1)[1]) if p.count("/") > 1 else 0)
+        entities = [f"{sig.entity}/{agent}" for sig in signals_of(order)] + thetas
+        if not all(e in rec.series for e in entities):
+            continue
+        for first, (expected, count) in sorted(batches.items()):
+            columns = []
+            for entity in entities:
+                steps, values = rec.series[entity]
+                lo, hi = np.searchsorted(steps, [first, first + count])
+                if hi - lo != count:
+                    break
+                columns.append(np.ascontiguousarray(values[lo:hi]).tobytes())
+            else:
+                if digest(columns).hex() != expected:
+                    return f"agent {agent}, steps {first}-{first + count - 1},"
+    return None
 
 
 def checked(path: str, rec: Recording) -> Recording:
@@ -150,6 +205,9 @@ def _read(files: list[Path]) -> Recording:
                 if not name.startswith("rerun."):
                     out.static.setdefault(entity, {})[name] = batch.column(name).to_pylist()
             continue
+        if "blake2b" in batch.schema.names and entity.startswith("digest/"):
+            _take_digests(out, entity[len("digest/"):], batch)
+            continue
         if "Scalars:scalars" not in batch.schema.names:
             continue
         steps = np.asarray(batch.column("step").to_numpy(zero_copy_only=False), dtype=np.int64)
@@ -165,6 +223,19 @@ def _read(files: list[Path]) -> Recording:
         out.series[entity] = (steps[order], values[order])
         out.times[entity] = nanos[order] / 1e9
     return out
+
+
+def _take_digests(out: Recording, agent: str, batch) -> None:
+    """The digests of one chunk of `/digest/<agent>`; one first step with two different
+    digests is damage (ValueError)."""
+    steps = batch.column("step").to_pylist()
+    hexes = batch.column("blake2b").to_pylist()
+    counts = batch.column("count").to_pylist()
+    known = out.digests.setdefault(agent, {})
+    for step, hexed, count in zip(steps, hexes, counts, strict=True):
+        entry = (str(hexed[0]), int(count[0]))
+        if known.setdefault(int(step), entry) != entry:
+            raise ValueError(f"two digests for agent {agent}'s batch at step {step}")
 
 
 def read_isolated(path: str, timeout: float = 1800.0) -> Recording:
@@ -184,7 +255,9 @@ def read_isolated(path: str, timeout: float = 1800.0) -> Recording:
         raise RecordingError(f"{path}: not a readable recording (Rerun's decoder stopped on "
                              "it: the file is damaged)")
     data = msgpack.unpackb(done.stdout, raw=False)
-    out = Recording(static=data["static"])
+    out = Recording(static=data["static"],
+                    digests={a: {int(k): tuple(v) for k, v in d}
+                             for a, d in data["digests"].items()})
     for entity, (steps, values, times) in data["series"].items():
         out.series[entity] = (np.frombuffer(steps, dtype=np.int64),
                               np.frombuffer(values, dtype=np.float64))
@@ -200,7 +273,7 @@ def _serve_read(path: str) -> int:
     except RecordingError as exc:
         print(str(exc), file=sys.stderr)
         return 2
-    data = {"static": rec.static,
+    data = {"static": rec.static, "digests": {a: list(d.items()) for a, d in rec.digests.items()},
             "series": {e: (np.ascontiguousarray(s, dtype=np.int64).tobytes(),
                            np.ascontiguousarray(v, dtype=np.float64).tobytes(),
                            np.ascontiguousarray(rec.times[e], dtype=np.float64).tobytes())
