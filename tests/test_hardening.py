@@ -11,6 +11,7 @@ import json
 import os
 import socket
 import subprocess
+import sys
 import threading
 import time
 from array import array
@@ -27,7 +28,7 @@ from agentd.core.reference import simulate
 from agentd.core.samples import COLUMNS, TelemetryBatch
 from agentd.formats import rrd, wire
 from agentd.formats.recording import record_trajectory
-from agentd.formats.topology import load, with_overrides
+from agentd.formats.topology import load, to_toml, with_overrides
 from agentd.runtime import cli
 from agentd.runtime.errors import InputError
 from agentd.runtime.network_checks import check_listen
@@ -631,3 +632,114 @@ def test_forged_telemetry_makes_the_recording_suspect_never_doubled(tmp_path):
         assert np.array_equal(x[outside], genuine[outside]), a.id
         assert np.array_equal(x[500:600], genuine[500:600]) or np.all(x[500:600] >= 99.0)
         assert data["agents"][a.id]["state"] == reference.final_state[a.id]
+
+
+# -- 15: a failed run is recorded up to the failure, and the failure is marked -------------
+
+@pytest.mark.process
+def test_a_failed_run_is_recorded_and_plotted_up_to_its_failure(tmp_path, capsys):
+    """Agent 3's state blows up within step 314 (its sample at t = 3.14 s is finite, a
+    later RK4 stage is not): the recording holds its samples up to step 314 (not only up
+    to the last whole batch, 299), marks where and why it failed (at the first step it
+    has no sample of), and `agentd plot` draws it and says so."""
+    data = shipped(FIRST)
+    data["run"]["t_end"] = 20.0
+    data["agents"][2]["plant"]["phi"] = ["x**1000"]
+    data["agents"][2]["x0"] = 1.001
+    path = tmp_path / "blowup.toml"
+    path.write_text(to_toml(data))
+    rec = tmp_path / "blowup.rrd"
+    result, out = launch(path, tmp_path, "--record", rec, timeout=120)
+    assert result.returncode == 3, result.stderr
+    assert out["reasons"][0].startswith("agent 3: state became non-finite at step 314")
+    recording = rrd.read(str(rec))
+    assert np.array_equal(recording.steps("x/3"), np.arange(315))
+    failures = {agent: (t, text) for agent, t, text in recording.failures}
+    assert failures["3"][0] == 3.15 and "non-finite at step 314" in failures["3"][1]
+    pytest.importorskip("matplotlib")
+    assert cli.main(["plot", str(rec), "-o", str(tmp_path / "figs")]) == 0
+    printed = capsys.readouterr().out
+    assert "the run failed at t = 3.15 s: agent 3: state became non-finite" in printed
+    assert (tmp_path / "figs" / "overview.png").stat().st_size > 0
+
+
+# -- 2, as another user: what a loopback TCP listener lets in, and what --keys keeps out ---
+
+TCP_PROBE = """
+import json, os, sys
+import zenoh                                    # loaded first, then the identity is dropped
+endpoint, uid, run, ca = sys.argv[1], int(sys.argv[2]), sys.argv[3], sys.argv[4]
+os.setgroups([]); os.setgid(uid); os.setuid(uid)
+c = zenoh.Config()
+for k, v in (("mode", "client"), ("scouting/multicast/enabled", False),
+             ("scouting/gossip/enabled", False), ("connect/endpoints", [endpoint]),
+             ("listen/endpoints", []), ("connect/timeout_ms", 2000),
+             ("transport/link/tls", {"root_ca_certificate": ca,
+                                     "verify_name_on_connect": False})):
+    c.insert_json5(k, json.dumps(v))
+out = {"uid": os.getuid()}
+try:
+    session = zenoh.open(c)
+except Exception:
+    out["zenoh"] = "refused"
+else:
+    keys = [str(r.ok.key_expr) for r in session.liveliness().get(f"agentd/{run}/alive/**",
+                                                                 timeout=2) if r.ok]
+    out["zenoh"], out["alive"] = "joined", sorted(keys)
+    session.close()
+print(json.dumps(out))
+"""
+
+
+@ROOT_ONLY
+@pytest.mark.process
+@pytest.mark.parametrize("mode", ["insecure", "secure"])
+def test_another_local_user_and_a_loopback_listener(mode, tmp_path):
+    """A user the test creates, with a Zenoh client of its own: through `--listen
+    tcp/127.0.0.1:P --insecure` it joins the run and sees its agents (what the warning
+    says, and why the listener is refused without --insecure); through a secure run's
+    `tls/127.0.0.1:P` (`--keys`) it is refused at the handshake."""
+    pytest.importorskip("cryptography")
+    from test_security import _other_user
+
+    from agentd.runtime.launcher import free_loopback_endpoint
+    keys = tmp_path / "keys"
+    assert cli.main(["keys", "init", str(keys)]) == 0
+    assert cli.main(["keys", "issue", str(keys), "--host", "alpha",
+                     "--address", "127.0.0.1"]) == 0
+    endpoint = free_loopback_endpoint()
+    run_id = f"other-{mode}-{os.getpid()}"
+    if mode == "secure":
+        endpoint = endpoint.replace("tcp/", "tls/")
+        extra = ["--keys", str(keys), "--host", "alpha"]
+    else:
+        extra = ["--insecure"]
+    proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST), "--t-end",
+                             "20", "--run-id", run_id, "--listen", endpoint, *extra,
+                             "--quiet"], cwd=tmp_path, stdout=subprocess.DEVNULL,
+                            stderr=subprocess.PIPE, text=True)
+    uid, name = _other_user()
+    seen: dict = {}
+    try:
+        deadline = time.monotonic() + 60
+        while time.monotonic() < deadline and proc.poll() is None:
+            probe = subprocess.run([sys.executable, "-c", TCP_PROBE, endpoint, str(uid),
+                                    run_id, str(keys / "ca.pem")],
+                                   capture_output=True, text=True, timeout=60)
+            seen = json.loads(probe.stdout)
+            if mode == "secure" or len(seen.get("alive", [])) >= 4:
+                break
+            time.sleep(0.2)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        proc.kill()
+        if name:
+            subprocess.run(["userdel", name], capture_output=True)
+    assert proc.returncode in (0, 1), err
+    assert seen.get("uid") == uid, seen
+    if mode == "insecure":
+        assert "warning: --insecure" in err and "any local user can join" in err, err
+        assert seen["zenoh"] == "joined", seen
+        assert {f"agentd/{run_id}/alive/agent/{a}" for a in "1234"} <= set(seen["alive"])
+    else:
+        assert seen["zenoh"] == "refused", seen

@@ -29,6 +29,8 @@ class TelemetryBatch:
     dropped: int                # stage messages this agent has dropped so far
     columns: dict[str, array]   # COLUMNS, each `count` values
     theta_hat: array            # count * n_params values, row-major
+    failure: str | None = None  # the agent's last batch before it failed: why (the
+                                # samples up to the failure; count may be 0)
 
 
 def batch_count(n_steps: int, size: int) -> int:

@@ -3,8 +3,9 @@
 The observer records a batch only if it is one an agent of this run could have sent: the
 sender named in the batch is the agent whose key it came on; it starts on a batch boundary
 inside the run; it holds exactly the samples of that batch (batch k: steps k*size ..
-min((k+1)*size, n_steps + 1) - 1), the agent's number of estimates, the `final` flag only
-in the run's last batch, and the times t_n = n dt of its steps. A second batch for steps
+min((k+1)*size, n_steps + 1) - 1; fewer in the last batch of an agent that failed, which
+says why), the agent's number of estimates, the `final` flag only in the run's last batch,
+and the times t_n = n dt of its steps. A second batch for steps
 already recorded must be the same batch (same digest): one that differs is a conflict, a
 sign that somebody else published on the agent's key.
 """
@@ -38,11 +39,12 @@ def inconsistency(batch: TelemetryBatch, key_agent: str | None, n_params: int | 
     last = batch_count(n_steps, size) - 1
     if k > last:
         return "beyond the run"
-    if batch.count != min(size, n_steps + 1 - batch.first):
-        return "wrong size"
+    full = min(size, n_steps + 1 - batch.first)
+    if batch.count != full and not (batch.failure is not None and batch.count < full):
+        return "wrong size"          # a failed agent's last batch holds fewer samples
     if batch.n_params != n_params:
         return "wrong estimates"
-    if batch.final != (k == last):
+    if batch.final != (k == last and batch.failure is None):
         return "wrong final flag"
     times = batch.columns["t"]
     first = batch.first

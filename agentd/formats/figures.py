@@ -68,6 +68,11 @@ def _panel(ax, name: str, title: str, ylabel: str, prefix: str, log: bool,
                     y = np.where(y > 0, y, np.nan)          # log axis: exact zeros left out
                 tag = f"agent {agent}{suffix}" + (f" ({label})" if len(runs) > 1 else "")
                 ax.plot(t, y, style, color=agent_colour(k), linewidth=1.2, label=tag)
+        for agent, t, _ in rec.failures:         # the run ends here: say so on the plot
+            k = list(facts["agents"]).index(agent) if agent in facts["agents"] else 0
+            ax.axvline(t, color=agent_colour(k), linestyle=(0, (2, 2)), linewidth=1.5,
+                       label=f"agent {agent} failed, t = {t:.6g} s"
+                             + (f" ({label})" if len(runs) > 1 else ""))
     ax.set_title(title)
     ax.set_xlabel("time $t$ [s]")
     ax.set_ylabel(ylabel)
@@ -121,7 +126,8 @@ def plot_recordings(recordings: list[tuple[str, Recording]], out_dir: str | Path
     plt = _pyplot()
     runs = [(Path(p).stem, rec) for p, rec in recordings]
     order = max(int(rec.run["order"]) for _, rec in runs)
-    title = " vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs)
+    title = " vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs) + failed_note(
+        runs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
@@ -135,6 +141,13 @@ def plot_recordings(recordings: list[tuple[str, Recording]], out_dir: str | Path
     written.append(_save(fig, out / f"graph.{fmt}", plt))
     written.append(_save(overview(runs, plt), out / f"overview.{fmt}", plt))
     return written
+
+
+def failed_note(runs: list[tuple[str, Recording]]) -> str:
+    """Title lines naming where and why agents failed (the first three), or ''."""
+    lines = [f"\nfailed at t = {t:.6g} s: {text}" for _, rec in runs
+             for _, t, text in rec.failures[:3]]
+    return "".join(lines).replace("$", r"\$")
 
 
 def overview(runs: list[tuple[str, Recording]], plt=None):
@@ -155,7 +168,8 @@ def overview(runs: list[tuple[str, Recording]], plt=None):
     facts = runs[0][1].run
     fig.suptitle(" vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs)
                  + f": order {facts['order']}, {facts['coupling']} coupling, "
-                   f"dt = {facts['dt']:g} s, $\\omega^T \\bar x$ = {facts['predicted']:.6g}")
+                   f"dt = {facts['dt']:g} s, $\\omega^T \\bar x$ = {facts['predicted']:.6g}"
+                 + failed_note(runs))
     return fig
 
 

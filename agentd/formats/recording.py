@@ -5,6 +5,7 @@ Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
   /x/<id> /v/<id> /z/<id> /s/<id> /theta_hat/<id>[/<k>] /zeta/<id> /N_zeta/<id> /u/<id>
   /dropped/<id>  malformed wire messages the agent has dropped so far
   /digest/<id>   each telemetry batch's digest and length, at its first step (rrd.read checks)
+  /failure/<id>  why the agent failed (TextLog), at the step after its last sample
   /graph         GraphNodes + GraphEdges (directed, information flow j -> i when a_ij > 0)
 """
 
@@ -164,7 +165,10 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
                                 for b in group])
         steps = np.concatenate([np.arange(b.first, b.first + b.count) for b in group])
         nanos = sim_time_ns(times)
-        series: dict[str, list[np.ndarray]] = {}
+        log_digests(rec, topo, group[0].agent,      # before the rows: a writer killed
+                    [(b.first, b.count, batch_digest(b, topo.settings.order).hex())
+                     for b in group if b.failure is None])    # between leaves no row
+        series: dict[str, list[np.ndarray]] = {}    # without its digest
         for b in group:
             for path, values in batch_series(topo, b):
                 series.setdefault(path, []).append(values)
@@ -178,23 +182,36 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
                                             rr.TimeColumn("step", sequence=steps[keep])],
                              columns=rr.Scalars.columns(scalars=values[keep]))
             written += len(steps[keep])
-        _log_digests(rec, topo, group)
     return written
 
 
-def _log_digests(rec: rr.RecordingStream, topo: Topology,
-                 group: list[TelemetryBatch]) -> None:
-    """Each batch's digest (telemetry_check.batch_digest) and length, at its first step on
-    `/digest/<id>`: agentd.formats.rrd.read checks the values against them, so a file
-    damaged where Rerun's format has no checksum is refused instead of misread."""
-    firsts = np.array([b.first for b in group], dtype=np.int64)
-    times = sim_time_ns(np.array([b.columns["t"][0] for b in group]))
-    rec.send_columns(f"digest/{group[0].agent}",
-                     indexes=[rr.TimeColumn("sim_time", duration=times),
+def log_digests(rec: rr.RecordingStream, topo: Topology, agent: str,
+                entries: list[tuple[int, int, str]]) -> None:
+    """Batches' digests (telemetry_check.batch_digest) as (first step, steps, hex), on
+    `/digest/<agent>` at each first step: agentd.formats.rrd.read checks the values
+    against them, so a file damaged where Rerun's format has no checksum is refused
+    instead of misread. (A failed agent's last, partial batch has none.)"""
+    if not entries:
+        return
+    firsts = np.array([e[0] for e in entries], dtype=np.int64)
+    rec.send_columns(f"digest/{agent}",
+                     indexes=[rr.TimeColumn("sim_time",
+                                            duration=sim_time_ns(firsts * topo.settings.dt)),
                               rr.TimeColumn("step", sequence=firsts)],
-                     columns=rr.AnyValues.columns(
-                         blake2b=[batch_digest(b, topo.settings.order).hex() for b in group],
-                         count=[b.count for b in group]))
+                     columns=rr.AnyValues.columns(blake2b=[e[2] for e in entries],
+                                                  count=[e[1] for e in entries]))
+
+
+def log_failure(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) -> None:
+    """Where and why an agent failed (its last batch's `failure`): a TextLog on
+    `/failure/<id>` at the step after its last sample."""
+    step = batch.first + batch.count
+    at = sim_time_ns(np.array([step * topo.settings.dt]))
+    rec.send_columns(f"failure/{batch.agent}",
+                     indexes=[rr.TimeColumn("sim_time", duration=at),
+                              rr.TimeColumn("step", sequence=[step])],
+                     columns=rr.TextLog.columns(text=[f"agent {batch.agent}: {batch.failure}"],
+                                                level=["ERROR"]))
 
 
 def log_batch(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch,

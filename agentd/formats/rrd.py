@@ -39,6 +39,8 @@ class Recording:
     """entity path -> sim_time in seconds (recorded as whole nanoseconds), by step."""
     digests: dict[str, dict[int, tuple[str, int]]] = field(default_factory=dict)
     """agent id -> first step of a batch -> (its digest, its number of steps)."""
+    failures: list[tuple[str, float, str]] = field(default_factory=list)
+    """(agent id, sim_time in seconds, text) of every agent that failed, by time."""
 
     @property
     def run(self) -> dict:
@@ -102,9 +104,11 @@ def sources(path: str) -> list[Path]:
     return [Path(path)] if Path(path).exists() else segments(path)
 
 
-def read(path: str) -> Recording:
+def read(path: str, verify: bool = True) -> Recording:
     """The recording at `path` (or its segments); RecordingError if it cannot be read (not
-    an RRD file, cut short or damaged beyond its whole frames, a directory)."""
+    an RRD file, cut short or damaged beyond its whole frames, a directory) or, with
+    `verify`, if what it holds differs from its digests (the observer reads its own
+    segments, cut wherever its writer was killed, without)."""
     files = sources(path)
     if not files:
         raise FileNotFoundError(path)
@@ -116,7 +120,7 @@ def read(path: str) -> Recording:
             why += ("; its whole frames are recovered by `rerun rrd optimize "
                     "--continue-on-error FILE -o NEW.rrd`")
         raise RecordingError(f"{path}: not a readable recording ({why})") from None
-    damaged = _damaged_batch(rec)
+    damaged = _damaged_batch(rec) if verify else None
     if damaged is not None:
         raise RecordingError(f"{path}: damaged: {damaged} do not match their digest")
     return rec
@@ -141,9 +145,12 @@ def _damaged_batch(rec: Recording) -> str | None:
     if not isinstance(order, int) or isinstance(order, bool):
         return None
     for agent, batches in rec.digests.items():
-        covered = np.zeros(0, dtype=np.int64)
-        if batches:
-            covered = np.concatenate([np.arange(f, f + n) for f, (_, n) in batches.items()])
+        ranges = [np.arange(f, f + n) for f, (_, n) in batches.items()]
+        end = max((f + n for f, (_, n) in batches.items()), default=0)
+        for who, t, _ in rec.failures:    # a failed agent's last samples: no digest
+            if who == agent and isinstance(dt, float):
+                ranges.append(np.arange(end, round(t / dt)))
+        covered = np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.int64)
         for entity in (e for e in rec.series if e.endswith(f"/{agent}")
                        or f"/{agent}/" in e):
             steps = rec.series[entity][0]
@@ -205,6 +212,12 @@ def _read(files: list[Path]) -> Recording:
                 if not name.startswith("rerun."):
                     out.static.setdefault(entity, {})[name] = batch.column(name).to_pylist()
             continue
+        if entity.startswith("failure/") and "TextLog:text" in batch.schema.names:
+            nanos = batch.column("sim_time").cast("int64").to_pylist()
+            texts = batch.column("TextLog:text").to_pylist()
+            out.failures += [(entity[len("failure/"):], n / 1e9, str(t[0]))
+                             for n, t in zip(nanos, texts, strict=True)]
+            continue
         if "blake2b" in batch.schema.names and entity.startswith("digest/"):
             _take_digests(out, entity[len("digest/"):], batch)
             continue
@@ -215,6 +228,7 @@ def _read(files: list[Path]) -> Recording:
         nanos = batch.column("sim_time").cast("int64").to_numpy(zero_copy_only=False)
         parts.setdefault(entity, []).append((steps, np.asarray(values, dtype=np.float64),
                                              np.asarray(nanos, dtype=np.int64)))
+    out.failures = sorted(set(out.failures), key=lambda f: (f[1], f[0]))
     for entity, chunks in parts.items():
         steps = np.concatenate([c[0] for c in chunks])
         values = np.concatenate([c[1] for c in chunks])
@@ -255,7 +269,7 @@ def read_isolated(path: str, timeout: float = 1800.0) -> Recording:
         raise RecordingError(f"{path}: not a readable recording (Rerun's decoder stopped on "
                              "it: the file is damaged)")
     data = msgpack.unpackb(done.stdout, raw=False)
-    out = Recording(static=data["static"],
+    out = Recording(static=data["static"], failures=[tuple(f) for f in data["failures"]],
                     digests={a: {int(k): tuple(v) for k, v in d}
                              for a, d in data["digests"].items()})
     for entity, (steps, values, times) in data["series"].items():
@@ -273,7 +287,8 @@ def _serve_read(path: str) -> int:
     except RecordingError as exc:
         print(str(exc), file=sys.stderr)
         return 2
-    data = {"static": rec.static, "digests": {a: list(d.items()) for a, d in rec.digests.items()},
+    data = {"static": rec.static, "failures": rec.failures,
+            "digests": {a: list(d.items()) for a, d in rec.digests.items()},
             "series": {e: (np.ascontiguousarray(s, dtype=np.int64).tobytes(),
                            np.ascontiguousarray(v, dtype=np.float64).tobytes(),
                            np.ascontiguousarray(rec.times[e], dtype=np.float64).tobytes())

@@ -19,6 +19,7 @@ from agentd.core.rk4 import STAGES
 from agentd.core.samples import COLUMNS, TelemetryBatch
 
 VERSION = 2
+MAX_FAILURE = 500             # characters of a failed agent's reason in its last batch
 # Why a message was refused: a fixed set (the counters a sender can never extend).
 WIRE_REASONS = ("bad length", "not msgpack", "not a map", "bad version", "wrong sender",
                 "bad field", "bad tag", "non-finite value", "bad telemetry")
@@ -221,6 +222,8 @@ def encode_telemetry(b: TelemetryBatch) -> bytes:
            "theta_hat": _f64_bytes(b.theta_hat)}
     for name in COLUMNS:
         msg[name] = _f64_bytes(b.columns[name])
+    if b.failure is not None:
+        msg["failure"] = b.failure[:MAX_FAILURE]
     return msgpack.packb(msg, use_bin_type=True)
 
 
@@ -230,8 +233,14 @@ def decode_telemetry(payload: bytes) -> TelemetryBatch:
     first, count = _get(msg, "first", int), _get(msg, "count", int)
     n_params, dropped = _get(msg, "n_params", int), _get(msg, "dropped", int)
     final = msg.get("final")
-    if not isinstance(final, bool) or first < 0 or count < 1 or n_params < 0:
+    failure = msg.get("failure")
+    if failure is not None and (not isinstance(failure, str) or len(failure) > MAX_FAILURE
+                                or final):
+        raise WireError("bad telemetry", "failure")
+    if (not isinstance(final, bool) or first < 0 or count < (0 if failure else 1)
+            or n_params < 0):
         raise WireError("bad telemetry", "header")
     columns = {name: _f64_array(msg.get(name), count, name) for name in COLUMNS}
     theta = _f64_array(msg.get("theta_hat"), count * n_params, "theta_hat")
-    return TelemetryBatch(agent, first, count, n_params, final, dropped, columns, theta)
+    return TelemetryBatch(agent, first, count, n_params, final, dropped, columns, theta,
+                          failure)

@@ -55,6 +55,7 @@ PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th s
 FETCH_TIMEOUT_S = 1.0
 LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per step
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
+FAILURE_SEND_S = 0.1          # a failed agent's last batch: time to leave before the close
 IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
 
 
@@ -216,6 +217,18 @@ class Agent:
         # The Zenoh peers linked to us once everyone we need is there (the full mesh: every
         # process; the sparse mesh above MESH_LIMIT: our graph neighbours and the observer).
         self.peers_at_start = len(self.session.info.peers_zid())
+
+    def _publish_failure(self, reason: str) -> None:
+        """The samples since the last batch, with why this agent failed, for the observer:
+        the recording then goes up to the failure and marks it. Given a moment to leave
+        before the session closes (best effort: the run is failing anyway)."""
+        if not self.opts.record or getattr(self, "telemetry_pub", None) is None:
+            return
+        try:
+            self.telemetry_pub.put(wire.encode_telemetry(self.node.failed_batch(reason)))
+        except zenoh.ZError:
+            return
+        time.sleep(FAILURE_SEND_S)
 
     def _publish_batches(self) -> None:
         for batch in self.node.take_batches():
@@ -499,12 +512,15 @@ class Agent:
                 return EXIT_START_TIMEOUT
             except NeighbourLost as exc:
                 say(f"agent {self.id}: run failed: {exc}")
+                self._publish_failure(f"run failed: {exc}")
                 return EXIT_RUN_FAILED
-            except DiskFailure:
+            except DiskFailure as exc:
+                self._publish_failure(f"run failed: {exc}")
                 return EXIT_DISK             # the launcher names it (the `disk` event)
             except NonFiniteState as exc:
                 say(f"agent {self.id}: {exc}")
                 emit("non_finite", id=self.id, step=exc.step, t=exc.t)
+                self._publish_failure(str(exc))
                 return EXIT_RUN_FAILED
         if not released:
             say(f"agent {self.id}: end not confirmed within {self.opts.end_timeout:g} s "

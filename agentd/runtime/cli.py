@@ -585,6 +585,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
                                 f"({exc.strerror or exc})") from None
     for path in written:
         print(path)
+    for path, rec in runs:
+        for _, t, text in rec.failures:
+            print(f"{path}: the run failed at t = {t:.6g} s: {text} (marked in the figures)")
     return 0
 
 

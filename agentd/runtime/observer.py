@@ -33,6 +33,7 @@ from agentd.runtime.presence import Presence, wait_until
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_OK, EXIT_INCOMPLETE, EXIT_SUSPECT, EXIT_UNWRITABLE = 0, 6, 7, 8
+MAX_FAILURES = 64             # failure marks per run (a restarted agent may fail again)
 RING_CAPACITY = 4096          # telemetry batches held between two polls
 ASK_AGAIN_S = 1.0             # how often missing batches are asked for
 MERGE_TIMEOUT_S = 120.0
@@ -78,6 +79,8 @@ class Observer:
         self.agents = {a.id: AgentRecord() for a in topo.agents}
         self.bad_messages = 0
         self.refused = dict.fromkeys(telemetry_check.REFUSALS, 0)
+        self._failures: set[tuple[str, str]] = set()   # (agent, reason) marked so far
+        self._marks: list[TelemetryBatch] = []         # failures still to be marked
         self._n_params = {a.id: a.controller.n_params for a in topo.agents}
         self.scalars = 0
         self.tokens: list = []
@@ -107,6 +110,8 @@ class Observer:
             return self._refuse(why)
         rec = self.agents[batch.agent]
         k = batch.first // s.telemetry_batch
+        if batch.failure is not None:
+            return self._failed(rec, k, batch)
         digest = telemetry_check.batch_digest(batch, s.order)
         if k in rec.batches:
             if rec.digests.get(k, digest) != digest and k not in rec.conflicts:
@@ -124,6 +129,18 @@ class Observer:
                                "theta_hat": list(batch.theta_hat[-batch.n_params:])}
         return batch
 
+    def _failed(self, rec: AgentRecord, k: int, batch: TelemetryBatch
+                ) -> TelemetryBatch | None:
+        """A failed agent's last batch: its samples up to the failure (once: a restarted
+        agent that fails again sends the same ones), and the failure, marked once per
+        reason. Not a complete batch: never counted as recorded."""
+        if (k in rec.batches or (batch.agent, batch.failure) in self._failures
+                or len(self._failures) >= MAX_FAILURES):
+            return None
+        self._failures.add((batch.agent, batch.failure))
+        self._marks.append(batch)
+        return batch if batch.count else None
+
     def _refuse(self, reason: str) -> None:
         self.bad_messages += 1
         self.refused[reason] += 1
@@ -131,14 +148,22 @@ class Observer:
     def _record(self, batches: list[TelemetryBatch]) -> None:
         """Write the batches of one drain together (one call per entity), then confirm
         the agents whose every batch is now in the recording."""
-        if batches:
-            try:
+        marks, self._marks = self._marks, []
+        try:
+            if batches:
                 self.scalars += self._layout.log_batches(self.rec, self.topo, batches,
                                                          self.present)
-            except RuntimeError as exc:          # Rerun's file writer has stopped
-                raise RecordingUnwritable(self._why_unwritable(exc)) from None
-            for agent_id in {b.agent for b in batches}:
-                self._confirm(agent_id)
+            for batch in marks:
+                self._layout.log_failure(self.rec, self.topo, batch)
+        except RuntimeError as exc:              # Rerun's file writer has stopped
+            raise RecordingUnwritable(self._why_unwritable(exc)) from None
+        for batch in batches:
+            if batch.failure is not None:        # a later copy of these steps: not again
+                for entity in self._layout.signal_paths(self.topo, batch.agent):
+                    self.present.setdefault(entity, set()).update(
+                        range(batch.first, batch.first + batch.count))
+        for agent_id in {b.agent for b in batches}:
+            self._confirm(agent_id)
 
     def _confirm(self, agent_id: str) -> None:
         rec = self.agents[agent_id]
@@ -391,6 +416,8 @@ class Observer:
         self._layout = recording
         self.rec = recording.open_recording(self._open_segment(), self.topo,
                                             self.opts.run_id)
+        for agent_id, entries in self._undigested.items():   # rows of earlier segments
+            recording.log_digests(self.rec, self.topo, agent_id, entries)  # without one
 
     def _open_segment(self) -> str:
         """The file this observer writes: segment k of the recording. A restarted observer
@@ -401,18 +428,20 @@ class Observer:
         earlier = rrd.segments(path)
         self.present: dict[str, set[int]] = {}
         recorded: dict[str, list] = {}     # entity -> (steps, values) of each segment
+        digested: dict[str, dict] = {}     # agent -> the digests the segments hold
+        self._undigested: dict[str, list] = {}   # complete batches without a digest
         if not self.opts.resume:
             for old in earlier:
                 old.unlink()
             earlier = []
         for seg in earlier:
             try:
-                got = rrd.read(str(seg))
+                got = rrd.read(str(seg), verify=False)
             except Exception as exc:  # a segment cut short mid-write: use what we can
                 try:
                     if not rrd.cut_to_whole_frames(seg, str(exc)):
                         raise
-                    got = rrd.read(str(seg))
+                    got = rrd.read(str(seg), verify=False)
                 except Exception as exc:
                     say(f"observer: segment {seg} unreadable ({exc}); its rows are fetched "
                         "again")
@@ -420,6 +449,8 @@ class Observer:
             for entity, (steps, values) in got.series.items():
                 self.present.setdefault(entity, set()).update(steps.tolist())
                 recorded.setdefault(entity, []).append((steps, values))
+            for agent_id, found in got.digests.items():
+                digested.setdefault(agent_id, {}).update(found)
         size = self.topo.settings.telemetry_batch
         n_steps = self.topo.settings.n_steps
         for agent_id, rec in self.agents.items():
@@ -432,6 +463,9 @@ class Observer:
                     rec.batches.add(k)
                     rec.digests[k] = telemetry_check.digest(
                         _values_at(*series[e], wanted).tobytes() for e in signals)
+                    if wanted.start not in digested.get(agent_id, {}):
+                        self._undigested.setdefault(agent_id, []).append(
+                            (wanted.start, len(wanted), rec.digests[k].hex()))
         return f"{path}.part{len(earlier)}" if earlier else f"{path}.part0"
 
     def _merge_segments(self) -> None:
