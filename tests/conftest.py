@@ -122,3 +122,19 @@ listen = "{listen}"
 [hosts.beta]
 agents = ["3", "4"]
 """
+
+
+def launch_alongside(body, stop, tmp_path: Path, t_end: str, run_id: str, endpoint: str,
+                     *extra: str):
+    """Paper case 1 in LAN mode on a loopback endpoint (so `--insecure`) while `body` (a
+    rogue or a querier with its own Zenoh session) runs in a thread; the thread is stopped
+    after."""
+    import threading
+    worker = threading.Thread(target=body)
+    worker.start()
+    try:
+        return launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
+                      "--listen", endpoint, "--insecure", *extra)
+    finally:
+        stop.set()
+        worker.join(timeout=120)

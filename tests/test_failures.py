@@ -30,6 +30,7 @@ from conftest import (
     agentd,
     assert_every_step_recorded,
     launch,
+    launch_alongside,
     processes,
     shipped,
     wait_until_alive,
@@ -48,20 +49,6 @@ def assert_equals_reference(data: dict, topo, rec: Path | None = None) -> None:
         for a in topo.agents:
             assert np.array_equal(recording.values(f"x/{a.id}"),
                                   np.array(reference.samples[a.id].columns["x"]))
-
-
-def launch_alongside(body, stop: threading.Event, tmp_path: Path, t_end: str, run_id: str,
-                     endpoint: str):
-    """Paper case 1 in LAN mode on a loopback endpoint while `body` (a rogue or a
-    querier with its own Zenoh session) runs in a thread; the thread is stopped after."""
-    worker = threading.Thread(target=body)
-    worker.start()
-    try:
-        return launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                      "--listen", endpoint, "--insecure")
-    finally:
-        stop.set()
-        worker.join(timeout=120)
 
 
 @pytest.mark.parametrize("path", [FIRST, SECOND], ids=["first-order", "second-order"])

@@ -576,7 +576,7 @@ def test_forged_telemetry_makes_the_recording_suspect_never_doubled(tmp_path):
     from agentd.runtime.launcher import free_loopback_endpoint
     from agentd.runtime.zenoh_config import open_session
 
-    from conftest import wait_until_alive
+    from conftest import launch_alongside, wait_until_alive
     t_end = "10"
     topo = with_overrides(load(FIRST), t_end=float(t_end))
     run_id = f"forge-{os.getpid()}"
@@ -604,15 +604,9 @@ def test_forged_telemetry_makes_the_recording_suspect_never_doubled(tmp_path):
                 pub.undeclare()
             session.close()
 
-    worker = threading.Thread(target=forge)
-    worker.start()
     rec = tmp_path / "forged.rrd"
-    try:
-        result, data = launch(FIRST, tmp_path, "--t-end", t_end, "--run-id", run_id,
-                              "--listen", endpoint, "--insecure", "--record", rec)
-    finally:
-        stop.set()
-        worker.join(timeout=60)
+    result, data = launch_alongside(forge, stop, tmp_path, t_end, run_id, endpoint,
+                                    "--record", str(rec))
     assert sent["n"] >= 12, sent
     assert "Traceback" not in result.stderr
     assert result.returncode == 3, result.stderr
@@ -743,3 +737,19 @@ def test_another_local_user_and_a_loopback_listener(mode, tmp_path):
         assert {f"agentd/{run_id}/alive/agent/{a}" for a in "1234"} <= set(seen["alive"])
     else:
         assert seen["zenoh"] == "refused", seen
+
+
+def test_the_summary_names_a_rho_weighted_point_for_what_it_is(write_topology, capsys):
+    """With rho_i that differ the predicted point is sum(omega_i xbar_i / rho_i) /
+    sum(omega_i / rho_i), not omega^T xbar: `check` and the summary say which."""
+    from agentd.core.summary import format_table, summarize
+    data = shipped(FIRST)
+    data["agents"][1]["controller"] = {"xbar": 2.0, "rho": 0.5}
+    topo = load(write_topology(data))
+    text = format_table(summarize(topo, {a.id: (0.0, 0.0) for a in topo.agents}))
+    assert "predicted (rho-weighted)   =" in text and "omega^T xbar" not in text
+    plain = load(FIRST)
+    text = format_table(summarize(plain, {a.id: (0.0, 0.0) for a in plain.agents}))
+    assert "predicted omega^T xbar     =" in text
+    assert cli.main(["check", str(write_topology(data, "w.toml"))]) == 0
+    assert "rho-weighted (predicted consensus point)" in capsys.readouterr().out

@@ -7,6 +7,11 @@ arrive in a ring channel polled by the control plane (a burst never blocks Zenoh
 it missed (dropped, evicted, or sent while the observer was paused) is asked for again from
 the agent's history queryable, once a second, until every batch is in.
 
+Only batches an agent of this run could have sent are recorded (agentd.core.
+telemetry_check), each (agent, step) once, with its digest; a different batch for steps
+already recorded is a conflict that makes the recording suspect (exit 7). A failed agent's
+last, partial batch is recorded once and its failure marked.
+
 A link Zenoh does not form again is not waited out: when an agent not yet recorded has been
 absent for REJOIN_AFTER_S, the observer leaves the mesh and joins it again with a new
 session (a new Zenoh id, which every peer links to afresh), keeping what it has recorded.
