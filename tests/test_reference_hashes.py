@@ -1,0 +1,42 @@
+"""The floats of both paper cases, both couplings, at full t_end, pinned: SHA-256 of every
+sampled series (t, x, v, z, s, zeta, n_zeta, u, theta_hat) and of the final state of every
+agent, as the reference solver computed them on commit c181711 (tests/data/
+reference_series.json). A refactor of the laws, plants or runtime must leave every one of
+them unchanged; `launch` equals the reference solver bit for bit (test_runtime.py,
+test_restart.py), so this pins distributed runs too."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from agentd.core.reference import simulate
+from agentd.formats.topology import load, with_overrides
+
+from conftest import FIRST, SECOND
+
+PINNED = json.loads((Path(__file__).parent / "data" / "reference_series.json").read_text())
+
+
+def sha(values) -> str:
+    return hashlib.sha256(np.asarray(values, dtype="<f8").tobytes()).hexdigest()
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("case, path", [("case1", FIRST), ("case2", SECOND)])
+@pytest.mark.parametrize("coupling", ["exact", "hold"])
+def test_every_series_equals_the_pinned_floats(case, path, coupling):
+    traj = simulate(with_overrides(load(path), coupling=coupling))
+    got = {}
+    for agent, log in traj.samples.items():
+        for name, column in log.columns.items():
+            got[f"{name}/{agent}"] = sha(column)
+        got[f"theta_hat/{agent}"] = sha(log.theta_hat)
+        got[f"final/{agent}"] = sha(traj.final_state[agent])
+    pinned = PINNED[f"{case}-{coupling}"]
+    assert got.keys() == pinned.keys()
+    assert [k for k in pinned if got[k] != pinned[k]] == []
