@@ -753,3 +753,29 @@ def test_the_summary_names_a_rho_weighted_point_for_what_it_is(write_topology, c
     assert "predicted omega^T xbar     =" in text
     assert cli.main(["check", str(write_topology(data, "w.toml"))]) == 0
     assert "rho-weighted (predicted consensus point)" in capsys.readouterr().out
+
+
+def test_a_failed_agents_last_batch_is_checked_against_the_whole_one():
+    """A failed agent's partial last batch (its samples up to the failure) is recorded
+    once; a whole batch for those steps later (the agent restarted) must begin with the
+    same samples, and a forged partial batch is a conflict when the genuine one comes."""
+    from agentd.core.telemetry_check import prefix
+    topo = with_overrides(load(FIRST), t_end=10.0)
+    key = wire.telemetry_key("r", "4")
+
+    def partial(batch: TelemetryBatch, count: int, why: str) -> bytes:
+        part = prefix(batch, count)
+        part.failure = why
+        return wire.encode_telemetry(part)
+    genuine = batch_like(topo, "4", 3, x=1.5)
+    for first, conflicts in ((partial(genuine, 40, "run failed: neighbour left"), {}),
+                             (partial(batch_like(topo, "4", 3, x=99.0), 40, "forged"),
+                              {"4": [3]})):
+        obs = Observer(topo, ObserverOptions(run_id="r", path="unused.rrd"),
+                       NetworkOptions())
+        assert obs._accept(first, key) is not None           # recorded: 40 samples
+        assert obs._accept(first, key) is None               # once
+        assert obs.agents["4"].batches == set()              # not a whole batch
+        assert obs._accept(wire.encode_telemetry(genuine), key) is not None
+        assert obs._conflicts() == conflicts
+        assert [b.failure for b in obs._marks] == [wire.decode_telemetry(first).failure]

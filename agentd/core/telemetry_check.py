@@ -68,5 +68,14 @@ def batch_digest(batch: TelemetryBatch, order: int) -> bytes:
     restarted agent's count differs while its samples are the same)."""
     columns = [batch.columns[sig.name].tobytes() for sig in signals_of(order)]
     n = batch.n_params
-    columns += [array("d", batch.theta_hat[k::n]).tobytes() for k in range(n)] if n else []
+    columns += [array("d", batch.theta_hat[k::n]).tobytes() for k in range(n)]
     return digest(columns)
+
+
+def prefix(batch: TelemetryBatch, count: int) -> TelemetryBatch:
+    """The first `count` samples of `batch` (to compare a whole batch with the part of it
+    a failed agent sent before)."""
+    n = batch.n_params
+    return TelemetryBatch(batch.agent, batch.first, count, n, False, batch.dropped,
+                          {name: col[:count] for name, col in batch.columns.items()},
+                          batch.theta_hat[:count * n])

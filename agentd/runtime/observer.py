@@ -69,6 +69,8 @@ class ObserverOptions:
 class AgentRecord:
     batches: set[int] = field(default_factory=set)
     digests: dict[int, bytes] = field(default_factory=dict)   # of the batches recorded
+    partials: dict[int, tuple[int, bytes]] = field(default_factory=dict)  # a failed
+    # agent's last batch k: (its samples, their digest)
     conflicts: set[int] = field(default_factory=set)           # batches that differed
     final_state: dict | None = None
     dropped: int = 0
@@ -119,12 +121,14 @@ class Observer:
             return self._failed(rec, k, batch)
         digest = telemetry_check.batch_digest(batch, s.order)
         if k in rec.batches:
-            if rec.digests.get(k, digest) != digest and k not in rec.conflicts:
-                rec.conflicts.add(k)
-                say(f"observer: agent {batch.agent}: a different telemetry batch for steps "
-                    f"{batch.first}-{batch.first + batch.count - 1}, already recorded; "
-                    "the recording is suspect")
+            if rec.digests.get(k, digest) != digest:
+                self._conflict(rec, k, batch)
             return None
+        if k in rec.partials:             # a failed agent's samples of it are recorded
+            count, partial = rec.partials[k]
+            if telemetry_check.batch_digest(telemetry_check.prefix(batch, count),
+                                            s.order) != partial:
+                self._conflict(rec, k, batch)
         rec.batches.add(k)
         rec.digests[k] = digest
         rec.dropped = max(rec.dropped, batch.dropped)
@@ -139,12 +143,28 @@ class Observer:
         """A failed agent's last batch: its samples up to the failure (once: a restarted
         agent that fails again sends the same ones), and the failure, marked once per
         reason. Not a complete batch: never counted as recorded."""
-        if (k in rec.batches or (batch.agent, batch.failure) in self._failures
-                or len(self._failures) >= MAX_FAILURES):
+        order = self.topo.settings.order
+        digest = telemetry_check.batch_digest(batch, order)
+        if k in rec.batches:             # recorded whole: a later partial copy adds nothing
+            return None
+        if k in rec.partials:            # recorded in part: the same samples, or a conflict
+            count, known = rec.partials[k]
+            if count == batch.count and known != digest:
+                self._conflict(rec, k, batch)
+            return None
+        if (batch.agent, batch.failure) in self._failures or len(self._failures) >= MAX_FAILURES:
             return None
         self._failures.add((batch.agent, batch.failure))
+        rec.partials[k] = (batch.count, digest)
         self._marks.append(batch)
         return batch if batch.count else None
+
+    def _conflict(self, rec: AgentRecord, k: int, batch: TelemetryBatch) -> None:
+        if k not in rec.conflicts:
+            rec.conflicts.add(k)
+            say(f"observer: agent {batch.agent}: a different telemetry batch for steps "
+                f"{batch.first}-{batch.first + batch.count - 1}, already recorded; the "
+                "recording is suspect")
 
     def _refuse(self, reason: str) -> None:
         self.bad_messages += 1
