@@ -171,8 +171,9 @@ KINDS = ["truncated", "empty", "garbage", "all-zero", "directory", "fifo",
 
 def test_random_bit_flips_are_refused_or_read_exactly(tmp_path, recording):
     """40 seeded single-bit flips anywhere in a recording: each is refused (a one-line
-    RecordingError, also where Rerun's decoder would abort the process) or reads every
-    number exactly as recorded (a flip in a series' colour); never a different value."""
+    RecordingError, also where Rerun's decoder would abort the process or stop early) or
+    reads every number exactly as recorded (a flip in a series' colour); never a
+    different value, a missing series or a missing batch."""
     import random
     good_bytes = recording.read_bytes()
     good = rrd.read(str(recording))
@@ -184,12 +185,12 @@ def test_random_bit_flips_are_refused_or_read_exactly(tmp_path, recording):
         path = tmp_path / f"flip{k}.rrd"
         path.write_bytes(bytes(data))
         try:
-            read = rrd.read_isolated(str(path))
+            read = rrd.checked(str(path), rrd.read_isolated(str(path)))   # as plot, export
         except rrd.RecordingError as exc:
             assert str(path) in str(exc) and "\n" not in str(exc)
             outcomes["refused"] += 1
             continue
-        assert read.run == good.run and read.series.keys() == good.series.keys()
+        assert read.run == good.run and read.series.keys() == good.series.keys(), k
         for entity, (steps, values) in good.series.items():
             assert np.array_equal(read.series[entity][0], steps), (k, entity)
             assert np.array_equal(read.series[entity][1], values), (k, entity)

@@ -25,9 +25,16 @@ def batches_of(topo) -> list:
 def written(path, topo, groups, present=None) -> tuple[rrd.Recording, int]:
     rec = recording.open_recording(str(path), topo, "test")
     scalars = sum(recording.log_batches(rec, topo, group, present) for group in groups)
+    counts: dict[str, int] = {}
+    for group in groups:
+        for b in group:
+            counts[b.agent] = counts.get(b.agent, 0) + 1
+    recording.log_contents(rec, counts)        # as the observer does last
     rec.flush()
     rec.disconnect()
-    return rrd.read(str(path)), scalars
+    # Rows left out (`present`: in an earlier segment) make this a segment, not a whole
+    # recording, which its digests would refuse as incomplete.
+    return rrd.read(str(path), verify=present is None), scalars
 
 
 def same(a: rrd.Recording, b: rrd.Recording) -> None:

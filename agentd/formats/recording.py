@@ -6,6 +6,7 @@ Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
   /dropped/<id>  malformed wire messages the agent has dropped so far
   /digest/<id>   each telemetry batch's digest and length, at its first step (rrd.read checks)
   /failure/<id>  why the agent failed (TextLog), at the step after its last sample
+  /digest/run, /digest/contents  digest of the run facts; batches per agent (written last)
   /graph         GraphNodes + GraphEdges (directed, information flow j -> i when a_ij > 0)
 """
 
@@ -202,6 +203,13 @@ def log_digests(rec: rr.RecordingStream, topo: Topology, agent: str,
                                                   count=[e[1] for e in entries]))
 
 
+def log_contents(rec: rr.RecordingStream, batches: dict[str, int]) -> None:
+    """How many telemetry batches (digests) the recording holds per agent, written last:
+    a whole recording that reads fewer (a damaged file the reader stopped in) is refused."""
+    rec.log("digest/contents", rr.AnyValues(agents=list(batches),
+                                            batches=list(batches.values())), static=True)
+
+
 def log_failure(rec: rr.RecordingStream, topo: Topology, batch: TelemetryBatch) -> None:
     """Where and why an agent failed (its last batch's `failure`): a TextLog on
     `/failure/<id>` at the step after its last sample."""
@@ -229,6 +237,7 @@ def record_trajectory(path: str, traj) -> int:
         batch = TelemetryBatch(agent_id, 0, len(log), log.n_params, True, 0, log.columns,
                                log.theta_hat)
         written += log_batch(rec, topo, batch)
+    log_contents(rec, dict.fromkeys(traj.samples, 1))
     rec.flush()
     rec.disconnect()
     from agentd.formats.rrd import compact

@@ -120,61 +120,85 @@ def read(path: str, verify: bool = True) -> Recording:
             why += ("; its whole frames are recovered by `rerun rrd optimize "
                     "--continue-on-error FILE -o NEW.rrd`")
         raise RecordingError(f"{path}: not a readable recording ({why})") from None
-    damaged = _damaged_batch(rec) if verify else None
+    whole = files == [Path(path)] and not Path(path).suffix[5:].isdigit()   # not a .part<k>
+    damaged = _damaged_batch(rec, whole) if verify else None
     if damaged is not None:
-        raise RecordingError(f"{path}: damaged: {damaged} do not match their digest")
+        raise RecordingError(f"{path}: damaged: {damaged} does not match the recording's "
+                             "digests")
     return rec
 
 
-def _damaged_batch(rec: Recording) -> str | None:
-    """The first batch whose recorded values differ from its digest ("agent 3, steps
-    500-599"), or None. Batches whose rows are not all in the file (a recording cut
-    short) are not checked: what is missing is missing, never misread."""
+def _damaged_batch(rec: Recording, whole: bool) -> str | None:
+    """What of the recording differs from its digests ("agent 3, steps 500-599"), or None.
+    Every series must be one of the run's agents' (no renamed entity), each step once at
+    its time n dt, and covered by a digest (or by a failed agent's last samples). A whole
+    recording (`whole`: one merged file) must hold every batch it has a digest of
+    completely, in every signal of its agent; the segments of an unfinished run may end
+    anywhere, so there a batch whose rows are not all in is not checked: what is missing
+    is missing, never misread. A recording from before digests is not checked."""
     from agentd.core.control import signals_of
     from agentd.core.telemetry_check import digest
     facts = rec.run
     recorded = rec.static.get("digest/run", {}).get("blake2b")
-    if recorded:
-        import hashlib
-        import json
-        mine = hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
-                               digest_size=16).hexdigest()
-        if [mine] != recorded[0]:
-            return "the run facts"
-    order, dt = facts.get("order"), facts.get("dt")
-    if not isinstance(order, int) or isinstance(order, bool):
-        return None
-    for agent, batches in rec.digests.items():
-        ranges = [np.arange(f, f + n) for f, (_, n) in batches.items()]
-        end = max((f + n for f, (_, n) in batches.items()), default=0)
-        for who, t, _ in rec.failures:    # a failed agent's last samples: no digest
-            if who == agent and isinstance(dt, float):
-                ranges.append(np.arange(end, round(t / dt)))
-        covered = np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.int64)
-        for entity in (e for e in rec.series if e.endswith(f"/{agent}")
-                       or f"/{agent}/" in e):
-            steps = rec.series[entity][0]
-            if (len(np.unique(steps)) != len(steps) or not np.isin(steps, covered).all()
-                    or (isinstance(dt, float) and not np.array_equal(
-                        np.rint(rec.times[entity] * 1e9), np.rint(steps * dt * 1e9)))):
-                return f"agent {agent}'s steps or times ({entity}),"
+    if not recorded:
+        return "the run facts' digest" if rec.digests else None
+    import hashlib
+    import json
+    mine = hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
+                           digest_size=16).hexdigest()
+    if [mine] != recorded[0]:
+        return "the run facts"
+    order, dt, agents = facts.get("order"), facts.get("dt"), facts.get("agents")
+    if (not isinstance(order, int) or isinstance(order, bool) or not isinstance(dt, float)
+            or not isinstance(agents, list)):
+        return "the run facts"
+    contents = rec.static.get("digest/contents", {})
+    counts = dict(zip(*(contents.get(k, [[]])[0] for k in ("agents", "batches")),
+                      strict=False))
+    if whole and not counts:
+        return "the list of its batches"
+    owned: set[str] = set()
+    for agent in map(str, agents):
         thetas = sorted((p for p in rec.series if p == f"theta_hat/{agent}"
                          or p.startswith(f"theta_hat/{agent}/")),
                         key=lambda p: int(p.rsplit("/", 1)[1]) if p.count("/") > 1 else 0)
         entities = [f"{sig.entity}/{agent}" for sig in signals_of(order)] + thetas
-        if not all(e in rec.series for e in entities):
-            continue
+        owned.update(entities, [f"dropped/{agent}"])
+        batches = rec.digests.get(agent, {})
+        if whole and len(batches) < counts.get(agent, 0):
+            return f"agent {agent}'s batches ({len(batches)} of {counts.get(agent, 0)})"
+        ranges = [np.arange(f, f + n) for f, (_, n) in batches.items()]
+        end = max((f + n for f, (_, n) in batches.items()), default=0)
+        for who, t, _ in rec.failures:    # a failed agent's last samples: no digest
+            if who == agent:
+                ranges.append(np.arange(end, round(t / dt)))
+        covered = np.concatenate(ranges) if ranges else np.zeros(0, dtype=np.int64)
+        for entity in [*entities, f"dropped/{agent}"]:
+            if entity not in rec.series:
+                if whole and batches:
+                    return f"agent {agent}'s series {entity} is missing:"
+                continue
+            steps = rec.series[entity][0]
+            if (len(np.unique(steps)) != len(steps) or not np.isin(steps, covered).all()
+                    or not np.array_equal(np.rint(rec.times[entity] * 1e9),
+                                          np.rint(steps * dt * 1e9))):
+                return f"agent {agent}'s steps or times ({entity})"
         for first, (expected, count) in sorted(batches.items()):
-            columns = []
+            columns, rows = [], []
             for entity in entities:
-                steps, values = rec.series[entity]
+                steps, values = rec.series.get(entity, (np.zeros(0, dtype=np.int64), None))
                 lo, hi = np.searchsorted(steps, [first, first + count])
-                if hi - lo != count:
-                    break
-                columns.append(np.ascontiguousarray(values[lo:hi]).tobytes())
-            else:
+                rows.append(hi - lo)
+                if hi - lo == count:
+                    columns.append(np.ascontiguousarray(values[lo:hi]).tobytes())
+            if all(n == count for n in rows):
                 if digest(columns).hex() != expected:
                     return f"agent {agent}, steps {first}-{first + count - 1},"
+            elif whole and any(rows):        # none at all: its rows never came
+                return f"agent {agent}, steps {first}-{first + count - 1} (incomplete),"
+    unknown = sorted(set(rec.series) - owned)
+    if unknown:
+        return f"series {unknown[0]!r} (of no agent of the run)"
     return None
 
 

@@ -398,6 +398,8 @@ class Observer:
         finally:
             if self.rec is not None:
                 try:
+                    self._layout.log_contents(self.rec, {a: len(r.batches)
+                                                         for a, r in self.agents.items()})
                     self.rec.flush()
                     self.rec.disconnect()
                 except RuntimeError as exc:
