@@ -221,8 +221,10 @@ class Agent:
     def _publish_failure(self, reason: str) -> None:
         """The samples since the last batch, with why this agent failed, for the observer:
         the recording then goes up to the failure and marks it. Given a moment to leave
-        before the session closes (best effort: the run is failing anyway)."""
-        if not self.opts.record or getattr(self, "telemetry_pub", None) is None:
+        before the session closes (best effort: the run is failing anyway). Not with
+        restarts on: a restarted agent mends the failure and sends the batch whole."""
+        if (not self.opts.record or self.opts.tolerate_departures
+                or getattr(self, "telemetry_pub", None) is None):
             return
         try:
             self.telemetry_pub.put(wire.encode_telemetry(self.node.failed_batch(reason)))
