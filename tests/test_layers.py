@@ -13,7 +13,7 @@ PACKAGE = ROOT / "agentd"
 PURE_STDLIB = {"__future__", "math", "cmath", "dataclasses", "typing", "itertools",
                "functools", "collections", "array", "ast", "random", "operator", "bisect", "types",
                "heapq", "enum", "numbers", "fractions", "decimal", "copy", "re", "string",
-               "warnings", "hashlib"}
+               "warnings", "hashlib", "json"}
 ALLOWED = {
     "core": PURE_STDLIB | {"numpy", "agentd.core"},
     "formats": None,     # anything but the runtime

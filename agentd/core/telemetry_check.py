@@ -13,6 +13,7 @@ sign that somebody else published on the agent's key.
 from __future__ import annotations
 
 import hashlib
+import json
 from array import array
 from collections.abc import Iterable
 
@@ -60,6 +61,13 @@ def digest(columns: Iterable[bytes]) -> bytes:
         h.update(len(raw).to_bytes(8, "little"))
         h.update(raw)
     return h.digest()
+
+
+def facts_digest(facts: dict) -> str:
+    """The digest of a run's facts (the recording's static `/run`), as JSON with sorted
+    keys, in hex: written with the recording, checked when it is read."""
+    return hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
+                           digest_size=16).hexdigest()
 
 
 def batch_digest(batch: TelemetryBatch, order: int) -> bytes:

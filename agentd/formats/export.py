@@ -28,7 +28,7 @@ def table(rec: Recording) -> pa.Table:
         raise ExportError("not an agentd recording (no /run facts)")
     columns: dict[str, list] = {"agent": [], "step": [], "t": []}
     names = [(sig.name, sig.entity) for sig in signals_of(int(facts["order"]))]
-    theta_width = max((_theta_entities(rec, a) for a in facts["agents"]), key=len, default=[])
+    theta_width = max((rec.theta_entities(a) for a in facts["agents"]), key=len, default=[])
     theta_names = (["theta_hat"] if len(theta_width) <= 1
                    else [f"theta_hat_{k}" for k in range(len(theta_width))])
     for name in [n for n, _ in names] + theta_names + ["dropped"]:
@@ -43,21 +43,13 @@ def table(rec: Recording) -> pa.Table:
         columns["t"].append(rec.times[key])
         for name, entity in names:
             columns[name].append(_aligned(rec, f"{entity}/{agent}", steps))
-        thetas = _theta_entities(rec, agent)
+        thetas = rec.theta_entities(agent)
         for k, name in enumerate(theta_names):
             columns[name].append(_aligned(rec, thetas[k], steps) if k < len(thetas)
                                  else np.full(len(steps), np.nan))
         columns["dropped"].append(_aligned(rec, f"dropped/{agent}", steps))
     return pa.table({name: pa.array(np.concatenate(parts) if parts else [])
                      for name, parts in columns.items()})
-
-
-def _theta_entities(rec: Recording, agent: str) -> list[str]:
-    single = f"theta_hat/{agent}"
-    if single in rec.series:
-        return [single]
-    found = [p for p in rec.series if p.startswith(single + "/")]
-    return sorted(found, key=lambda p: int(p.rsplit("/", 1)[1]))
 
 
 def _aligned(rec: Recording, path: str, steps: np.ndarray) -> np.ndarray:

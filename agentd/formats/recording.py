@@ -22,7 +22,7 @@ import rerun.blueprint as rrb
 from agentd.core.control import signals_of
 from agentd.core.samples import TelemetryBatch
 from agentd.core.spec import Topology
-from agentd.core.telemetry_check import batch_digest
+from agentd.core.telemetry_check import batch_digest, facts_digest
 
 
 def theta_paths(agent_id: str, n_params: int) -> list[str]:
@@ -111,14 +111,6 @@ def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream
     rec.log("digest/run", rr.AnyValues(blake2b=facts_digest(facts)), static=True)
     _style_series(rec, topo)
     return rec
-
-
-def facts_digest(facts: dict) -> str:
-    """The digest of the run facts as JSON (rrd.read checks it against what it reads)."""
-    import hashlib
-    import json
-    return hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
-                           digest_size=16).hexdigest()
 
 
 def run_facts(topo: Topology) -> dict:

@@ -51,6 +51,16 @@ class Recording:
                 out[k] = v[0][0] if len(v[0]) == 1 and k not in ("agents", "omega") else v[0]
         return out
 
+    def theta_entities(self, agent: str) -> list[str]:
+        """The recorded estimate series of one agent: `theta_hat/<id>`, or
+        `theta_hat/<id>/<k>` in k's order for vector estimates."""
+        single = f"theta_hat/{agent}"
+        if single in self.series:
+            return [single]
+        found = [p for p in self.series if p.startswith(single + "/")
+                 and p.rsplit("/", 1)[1].isdigit()]
+        return sorted(found, key=lambda p: int(p.rsplit("/", 1)[1]))
+
     def steps(self, path: str) -> np.ndarray:
         return self.series[path][0]
 
@@ -137,16 +147,12 @@ def _damaged_batch(rec: Recording, whole: bool) -> str | None:
     anywhere, so there a batch whose rows are not all in is not checked: what is missing
     is missing, never misread. A recording from before digests is not checked."""
     from agentd.core.control import signals_of
-    from agentd.core.telemetry_check import digest
+    from agentd.core.telemetry_check import digest, facts_digest
     facts = rec.run
     recorded = rec.static.get("digest/run", {}).get("blake2b")
     if not recorded:
         return "the run facts' digest" if rec.digests else None
-    import hashlib
-    import json
-    mine = hashlib.blake2b(json.dumps(facts, sort_keys=True).encode(),
-                           digest_size=16).hexdigest()
-    if [mine] != recorded[0]:
+    if [facts_digest(facts)] != recorded[0]:
         return "the run facts"
     order, dt, agents = facts.get("order"), facts.get("dt"), facts.get("agents")
     if (not isinstance(order, int) or isinstance(order, bool) or not isinstance(dt, float)
@@ -159,10 +165,8 @@ def _damaged_batch(rec: Recording, whole: bool) -> str | None:
         return "the list of its batches"
     owned: set[str] = set()
     for agent in map(str, agents):
-        thetas = sorted((p for p in rec.series if p == f"theta_hat/{agent}"
-                         or p.startswith(f"theta_hat/{agent}/")),
-                        key=lambda p: int(p.rsplit("/", 1)[1]) if p.count("/") > 1 else 0)
-        entities = [f"{sig.entity}/{agent}" for sig in signals_of(order)] + thetas
+        entities = [f"{sig.entity}/{agent}" for sig in signals_of(order)]
+        entities += rec.theta_entities(agent)
         owned.update(entities, [f"dropped/{agent}"])
         batches = rec.digests.get(agent, {})
         if whole and len(batches) < counts.get(agent, 0):
