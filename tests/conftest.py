@@ -51,10 +51,13 @@ def write_topology(tmp_path: Path):
     return write
 
 
-def stage_record(ver: int = 2, stage: int = 0, step: int = 0, x: float = 0.0, v: float = 0.0,
-                 sender: bytes = b"1") -> bytes:
-    """A stage message laid out as README "Wire format" documents it (version 2), written
-    independently of agentd.formats.wire so that the tests check the layout too."""
+def stage_record(ver: int = 3, stage: int = 0, step: int = 0, x: float = 0.0, v: float = 0.0,
+                 sender: bytes = b"1", size: int = 2) -> bytes:
+    """A stage message of a plant with output (x, v) (size 1: (x,)), laid out as README
+    "Wire format" documents it (version 3), written independently of agentd.formats.wire
+    so that the tests check the layout too."""
+    if size == 1:
+        return struct.pack("<BBqd", ver, stage, step, x) + sender
     return struct.pack("<BBqdd", ver, stage, step, x, v) + sender
 
 

@@ -16,7 +16,7 @@ from array import array
 
 import zenoh
 
-from agentd.core.samples import COLUMNS, TelemetryBatch
+from agentd.core.samples import TelemetryBatch
 from agentd.formats import wire
 
 
@@ -39,9 +39,13 @@ def config(args: argparse.Namespace) -> zenoh.Config:
     return c
 
 
+# The columns of a first-order agent of the paper's law with one estimate.
+COLUMNS = ("t", "x", "z", "zeta", "n_zeta", "u", "theta_hat")
+
+
 def forged_batch(agent: str, first: int, count: int, final: bool) -> TelemetryBatch:
     columns = {name: array("d", [99.0] * count) for name in COLUMNS}
-    return TelemetryBatch(agent, first, count, 1, final, 0, columns, array("d", [99.0] * count))
+    return TelemetryBatch(agent, first, count, final, 0, columns)
 
 
 def main() -> None:

@@ -106,9 +106,10 @@ def test_plot_writes_the_papers_figures(recorded, case, tmp_path):
     rec_path, topo = recorded[case]
     done = agentd("plot", rec_path, "-o", tmp_path, timeout=120)
     assert done.returncode == 0, done.stderr
-    names = {"positions", "estimates", "nussbaum", "consensus_error", "graph", "overview"}
+    names = {"positions", "estimates", "nussbaum", "consensus_error", "graph", "overview",
+             "nussbaum_gain", "inputs", "pi_errors"}      # a panel per declared signal
     if topo.settings.order == 2:
-        names.add("velocities")
+        names |= {"velocities", "filtered_errors"}
     assert {p.stem for p in tmp_path.glob("*.png")} == names
     for p in tmp_path.glob("*.png"):
         png_is_a_picture(p)
@@ -121,7 +122,7 @@ def test_plotted_data_are_the_recorded_data(recorded):
     fig = figures.overview([("run", rec)])
     panels = {ax.get_title(): ax for ax in fig.axes}
     positions = panels["positions $x_i(t)$"]
-    error = panels[r"consensus error $|x_i(t) - \omega^T \bar x|$"]
+    error = panels[figures.ERROR[1]]
     reference = simulate(topo)
     for k, a in enumerate(topo.agents):
         line = positions.lines[k]
@@ -135,6 +136,9 @@ def test_plotted_data_are_the_recorded_data(recorded):
         assert np.array_equal(np.nan_to_num(shown), want)
     assert error.get_yscale() == "log"
     assert positions.get_xlabel() == "time $t$ [s]"
+    dashed = [line for line in positions.lines if line.get_label() == "predicted"]
+    assert len(dashed) == 1 and dashed[0].get_linestyle() == "--"
+    assert set(dashed[0].get_ydata()) == {topo.predicted_consensus()}
 
 
 def test_plot_overlays_two_runs(recorded, tmp_path):
@@ -146,7 +150,7 @@ def test_plot_overlays_two_runs(recorded, tmp_path):
     runs = [("exact", rrd.read(str(rec_path))), ("hold", rrd.read(str(hold)))]
     fig = figures.overview(runs)
     positions = fig.axes[0]
-    assert len(positions.lines) == 8
+    assert len([line for line in positions.lines if line.get_label().startswith("agent")]) == 8
     assert {line.get_linestyle() for line in positions.lines} == {"-", "--"}
     done = agentd("plot", rec_path, hold, "-o", tmp_path / "both", "--format", "svg",
                   timeout=120)

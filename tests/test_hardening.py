@@ -22,10 +22,9 @@ import pytest
 
 from agentd.core import telemetry_check
 from agentd.core.closed_loop import AgentDynamics, AgentIntegrator, NonFiniteState
-from agentd.core.control import Controller
-from agentd.core.plant import SimulatedPlant
+from agentd.core.laws.psillakis import Psillakis
 from agentd.core.reference import simulate
-from agentd.core.samples import COLUMNS, TelemetryBatch
+from agentd.core.samples import TelemetryBatch, column_keys
 from agentd.formats import rrd, wire
 from agentd.formats.recording import record_trajectory
 from agentd.formats.topology import load, to_toml, with_overrides
@@ -311,31 +310,32 @@ def test_a_predicted_point_that_is_not_finite_is_refused(write_topology, capsys)
 
 # -- 9: laws that the tracer cannot record, laws that overflow -----------------------------
 
-class AbsController(Controller):
-    """The paper's law with xi + 0.1 |xi| for xi: abs() of a traced value, which the
-    tracer's placeholders do not support."""
+class AbsController(Psillakis):
+    """The paper's law with its neighbours' outputs moved by 0.1 |x_j|: abs() of a traced
+    value, which the tracer's placeholders do not support."""
 
-    def evaluate(self, state, measured, xi, xi_v, cos=None):
-        return super().evaluate(state, measured, xi + 0.1 * abs(xi), xi_v)
+    def derivative(self, t, state, own, nbrs, weights, ops):
+        moved = [[n[0] + 0.1 * abs(n[0])] for n in nbrs]
+        return super().derivative(t, state, own, moved, weights, ops)
 
 
-class ExplodingController(Controller):
+class ExplodingController(Psillakis):
     """A Nussbaum-like gain exp(zeta^2) computed with math.exp: OverflowError, where float
     arithmetic would have given inf."""
 
-    def evaluate(self, state, measured, xi, xi_v, cos=None):
+    def derivative(self, t, state, own, nbrs, weights, ops):
         import math
-        d, signals = super().evaluate(state, measured, xi, xi_v)
-        return [v * math.exp(1e3 * state[-1] ** 2 + 800) for v in d], signals
+        d, u, signals = super().derivative(t, state, own, nbrs, weights, ops)
+        return [v * math.exp(1e3 * state[-1] ** 2 + 800) for v in d], u, signals
 
 
 def integrator_with(controller_class, t_steps: int = 50) -> AgentIntegrator:
     topo = load(FIRST)
     spec = topo.agents[0]
     weights = [w for _, w in topo.graph.in_neighbours(spec.id)]
-    dyn = AgentDynamics(SimulatedPlant(spec.plant), controller_class(spec.controller),
-                        weights)
-    y0 = [spec.x0, *Controller(spec.controller).initial_state()]
+    law = controller_class(spec.law.interface, **spec.law.values)
+    dyn = AgentDynamics(spec.plant, law, weights)
+    y0 = [*spec.state0, *law.initial_state()]
     return AgentIntegrator(dyn, y0, topo.settings.dt, traced=True)
 
 
@@ -344,10 +344,10 @@ def test_a_law_the_tracer_cannot_record_runs_as_written():
     class's), the same floats as untraced, and no TypeError."""
     traced = integrator_with(AbsController)
     plain = AgentIntegrator(traced.dynamics, traced.y, traced.dt, traced=False)
-    base = integrator_with(Controller)
+    base = integrator_with(Psillakis)
     for _ in range(40):
         for integ in (traced, plain, base):
-            integ.advance([2.0, -1.0], [0.0, 0.0])
+            integ.advance([(0, 0, 2.0), (0, 0, -1.0)])
     assert traced.y == plain.y and traced.y != base.y
 
 
@@ -355,7 +355,7 @@ def test_an_overflowing_law_is_a_non_finite_state():
     integ = integrator_with(ExplodingController)
     with pytest.raises(NonFiniteState) as info:
         for _ in range(400):
-            integ.advance([2.0, -1.0], [0.0, 0.0])
+            integ.advance([(0, 0, 2.0), (0, 0, -1.0)])
     assert "state became non-finite at step" in str(info.value)
 
 
@@ -518,20 +518,20 @@ def batch_like(topo, agent: str, k: int, x: float = 99.0, size: int | None = Non
     s = topo.settings
     first = k * s.telemetry_batch if first is None else first
     count = size or min(s.telemetry_batch, s.n_steps + 1 - first)
-    n_params = topo.agent(agent).controller.n_params
-    cols = {c: array("d", [x] * count) for c in COLUMNS}
+    cols = {c: array("d", [x] * count) for c in column_keys(topo.agent(agent).series)}
     cols["t"] = array("d", [(first + n) * s.dt for n in range(count)])
-    return TelemetryBatch(sender or agent, first, count, n_params,
-                          first + count == s.n_steps + 1, 0, cols,
-                          array("d", [x] * (count * n_params)))
+    return TelemetryBatch(sender or agent, first, count,
+                          first + count == s.n_steps + 1, 0, cols)
 
 
 def test_only_batches_consistent_with_the_run_are_accepted():
     topo = with_overrides(load(FIRST), t_end=10.0)
     s = topo.settings
 
+    keys = column_keys(topo.agent("4").series)
+
     def why(batch: TelemetryBatch, key_agent: str = "4") -> str | None:
-        return telemetry_check.inconsistency(batch, key_agent, 1, s.n_steps,
+        return telemetry_check.inconsistency(batch, key_agent, keys, s.n_steps,
                                              s.telemetry_batch, s.dt)
     assert why(batch_like(topo, "4", 3)) is None
     assert why(batch_like(topo, "4", 10)) is None                   # the last: 1 sample
@@ -545,8 +545,11 @@ def test_only_batches_consistent_with_the_run_are_accepted():
     off = batch_like(topo, "4", 3)
     off.final = True
     assert why(off) == "wrong final flag"
-    assert telemetry_check.inconsistency(batch_like(topo, "4", 3), "4", 2, s.n_steps,
-                                         s.telemetry_batch, s.dt) == "wrong estimates"
+    assert telemetry_check.inconsistency(batch_like(topo, "4", 3), "4", (*keys, "extra"),
+                                         s.n_steps, s.telemetry_batch, s.dt) == "wrong series"
+    renamed = batch_like(topo, "4", 3)
+    renamed.columns["zz"] = renamed.columns.pop("zeta")
+    assert why(renamed) == "wrong series"
 
 
 def test_the_observer_records_one_batch_per_step_and_counts_conflicts():
@@ -747,10 +750,10 @@ def test_the_summary_names_a_rho_weighted_point_for_what_it_is(write_topology, c
     data = shipped(FIRST)
     data["agents"][1]["controller"] = {"xbar": 2.0, "rho": 0.5}
     topo = load(write_topology(data))
-    text = format_table(summarize(topo, {a.id: (0.0, 0.0) for a in topo.agents}))
+    text = format_table(summarize(topo, {a.id: (0.0,) for a in topo.agents}))
     assert "predicted (rho-weighted)   =" in text and "omega^T xbar" not in text
     plain = load(FIRST)
-    text = format_table(summarize(plain, {a.id: (0.0, 0.0) for a in plain.agents}))
+    text = format_table(summarize(plain, {a.id: (0.0,) for a in plain.agents}))
     assert "predicted omega^T xbar     =" in text
     assert cli.main(["check", str(write_topology(data, "w.toml"))]) == 0
     assert "rho-weighted (predicted consensus point)" in capsys.readouterr().out

@@ -32,10 +32,10 @@ def imports(path: Path) -> set[str]:
 
 
 def modules(layer: str) -> list[Path]:
-    return sorted((PACKAGE / layer).glob("*.py"))
+    return sorted((PACKAGE / layer).rglob("*.py"))      # with core/laws, core/plants
 
 
-@pytest.mark.parametrize("path", modules("core"), ids=lambda p: p.name)
+@pytest.mark.parametrize("path", modules("core"), ids=lambda p: str(p.relative_to(PACKAGE)))
 def test_the_core_imports_only_the_core_numpy_and_pure_stdlib(path):
     for name in imports(path):
         top = name.split(".")[0]

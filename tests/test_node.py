@@ -88,15 +88,15 @@ def test_early_values_are_buffered_and_used_in_neighbour_order():
     assert node.neighbours == ("2", "4")
     own = node.outgoing()
     assert (own.step, own.stage) == (0, 0) and node.outgoing() is None      # handed out once
-    assert node.deliver("4", StageValue(0, 1, 7.0, 0.0)) is None            # early: kept
-    assert node.deliver("4", StageValue(0, 0, 3.0, 0.0)) is None
+    assert node.deliver("4", StageValue(0, 1, 7.0)) is None            # early: kept
+    assert node.deliver("4", StageValue(0, 0, 3.0)) is None
     assert node.missing() == "2"
-    assert node.deliver("2", StageValue(0, 0, 2.0, 0.0)) is None
+    assert node.deliver("2", StageValue(0, 0, 2.0)) is None
     assert node.missing() is None
     node.advance()
     assert node.tag == 1 and node.outgoing() is not None
     assert node.missing() == "2"                                             # 4's came early
-    node.deliver("2", StageValue(0, 1, 5.0, 0.0))
+    node.deliver("2", StageValue(0, 1, 5.0))
     assert node.missing() is None
     assert node.dropped == 0
 
@@ -105,18 +105,20 @@ def test_bad_deliveries_are_dropped_with_a_fixed_reason():
     _, node = two_agents()
     node.outgoing()
     for j in ("2", "4"):
-        node.deliver(j, StageValue(0, 0, 1.0, 0.0))
+        node.deliver(j, StageValue(0, 0, 1.0))
     node.advance()                                                            # now at tag 1
-    assert node.deliver("2", StageValue(0, 0, 1.0, 0.0)) == "stale tag"
-    assert node.deliver("2", StageValue(10 ** 6, 0, 1.0, 0.0)) == "tag too far ahead"
-    assert node.deliver("2", StageValue(0, 2, 1.0, 0.0)) is None
-    assert node.deliver("2", StageValue(0, 2, 1.0, 0.0)) == "duplicate tag"
-    assert node.deliver("3", StageValue(0, 1, 1.0, 0.0)) == "unknown sender"
+    assert node.deliver("2", StageValue(0, 0, 1.0)) == "stale tag"
+    assert node.deliver("2", StageValue(10 ** 6, 0, 1.0)) == "tag too far ahead"
+    assert node.deliver("2", StageValue(0, 2, 1.0)) is None
+    assert node.deliver("2", StageValue(0, 2, 1.0)) == "duplicate tag"
+    assert node.deliver("3", StageValue(0, 1, 1.0)) == "unknown sender"
+    assert node.deliver("2", StageValue(0, 3, 1.0, 0.0)) == "wrong output size"   # (x, v)
     node.refuse("not msgpack")
-    assert node.dropped == 5 and node.conflict is None
+    assert node.dropped == 6 and node.conflict is None
     assert set(DROP_REASONS) <= set(node.drop_reasons)
     assert {k: v for k, v in node.drop_reasons.items() if v} == {
         "stale tag": 1, "tag too far ahead": 1, "duplicate tag": 1, "unknown sender": 1,
+        "wrong output size": 1,
         "not msgpack": 1}
 
 
@@ -124,11 +126,11 @@ def test_bad_deliveries_are_dropped_with_a_fixed_reason():
 def test_two_different_values_for_one_tag_are_a_conflict_never_silent(when):
     _, node = two_agents()
     node.outgoing()
-    node.deliver("2", StageValue(0, 0, 1.0, 0.0))
-    node.deliver("4", StageValue(0, 0, 1.0, 0.0))
+    node.deliver("2", StageValue(0, 0, 1.0))
+    node.deliver("4", StageValue(0, 0, 1.0))
     if when == "used":
         node.advance()                      # the first value was used; the second is stale
-    assert node.deliver("2", StageValue(0, 0, 1.5, 0.0)) == "conflicting value"
+    assert node.deliver("2", StageValue(0, 0, 1.5)) == "conflicting value"
     assert node.conflict == ("2", 0, 0)
 
 

@@ -6,8 +6,9 @@ import math
 import numpy as np
 import pytest
 
-from agentd.core.control import nussbaum
 from agentd.core.graph import laplacian
+from agentd.core.laws.psillakis import NUSSBAUM
+from agentd.core.model import MATH
 from agentd.core.reference import simulate
 from agentd.formats.topology import load, with_overrides
 
@@ -62,7 +63,7 @@ def rk4(f, y, dt, n, L):
 def test_shared_laws_match_the_papers_matrix_form(path, rhs, order):
     topo = with_overrides(load(path), t_end=8.0)
     L = laplacian(topo.graph)
-    x0 = np.array([a.x0 for a in topo.agents])
+    x0 = np.array([a.state0[0] for a in topo.agents])
     y0 = np.concatenate([x0, np.zeros(4 * (order + 2))])   # v, w, theta_hat, zeta all 0
     expected = rk4(rhs, y0, topo.settings.dt, topo.settings.n_steps, L).reshape(order + 3, 4)
     traj = simulate(topo)
@@ -80,6 +81,10 @@ def test_samples_hold_every_step_and_the_signals_of_the_law():
     assert c["x"][0] == 3.0 and c["z"][0] == 0.0           # x(0) = xbar, w(0) = 0
     for n in (0, 50, 100):
         assert c["n_zeta"][n] == nussbaum(c["zeta"][n])
+
+
+def nussbaum(k: float) -> float:
+    return NUSSBAUM["k2cos"](k, MATH)
 
 
 def test_nussbaum_function():

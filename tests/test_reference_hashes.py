@@ -33,9 +33,16 @@ def test_every_series_equals_the_pinned_floats(case, path, coupling):
     traj = simulate(with_overrides(load(path), coupling=coupling))
     got = {}
     for agent, log in traj.samples.items():
-        for name, column in log.columns.items():
-            got[f"{name}/{agent}"] = sha(column)
-        got[f"theta_hat/{agent}"] = sha(log.theta_hat)
+        cols = log.columns
+        thetas = sorted(k for k in cols if k == "theta_hat" or k.startswith("theta_hat_"))
+        for name, column in cols.items():
+            if name not in thetas:
+                got[f"{name}/{agent}"] = sha(column)
+        # pinned row-major, as the sample log kept them: theta_hat_0, _1, .. of step 0, ...
+        got[f"theta_hat/{agent}"] = sha(np.column_stack([cols[k] for k in thetas]).ravel())
+        if "v" not in cols:          # first order: v was kept as 0.0, s as z; not series now
+            got[f"v/{agent}"] = sha(np.zeros(len(cols["x"])))
+            got[f"s/{agent}"] = sha(cols["z"])
         got[f"final/{agent}"] = sha(traj.final_state[agent])
     pinned = PINNED[f"{case}-{coupling}"]
     assert got.keys() == pinned.keys()

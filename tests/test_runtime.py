@@ -88,7 +88,8 @@ def test_distributed_run_equals_the_centralised_solver(path, coupling, tmp_path)
             name = {"n_zeta": "N_zeta"}.get(field, field)
             assert np.array_equal(recording.values(f"{name}/{a.id}"),
                                   np.array(log.columns[field])), (a.id, field)
-        assert np.array_equal(recording.values(f"theta_hat/{a.id}"), np.array(log.theta_hat))
+        assert np.array_equal(recording.values(f"theta_hat/{a.id}"),
+                              np.array(log.columns["theta_hat"]))
     graph = recording.static["graph"]
     assert graph["GraphNodes:node_ids"] == [["1", "2", "3", "4"]]
     edges = {(e["first"], e["second"]) for e in graph["GraphEdges:edges"][0]}
@@ -160,15 +161,16 @@ def test_sigint_stops_every_child_and_leaves_a_readable_recording(tmp_path):
     assert check.returncode == 0, check.stderr
 
 
-MALFORMED_STAGE = [
+MALFORMED_STAGE = [                      # to a first-order run: outputs (x,)
     b"\x00\x01garbage",
     msgpack.packb({"ver": 1, "id": "1", "step": 0, "stage": 0, "x": 1.0, "v": 0.0}),
-    stage_record(ver=99),
-    stage_record(step=5, sender=b"2"),
-    stage_record(stage=7),
-    stage_record(step=3, stage=1, x=float("nan")),
-    stage_record(v=float("inf")),
-    stage_record(step=10 ** 9),
+    stage_record(ver=99, size=1),
+    stage_record(step=5, sender=b"2", size=1),
+    stage_record(stage=7, size=1),
+    stage_record(step=3, stage=1, x=float("nan"), size=1),
+    stage_record(x=float("inf"), size=1),
+    stage_record(step=10 ** 9, size=1),
+    stage_record(step=2),                # (x, v): the wrong length for this run
 ]
 MALFORMED_TELEMETRY = [
     b"\x00\x01garbage",

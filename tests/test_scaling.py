@@ -29,7 +29,7 @@ def test_vectorised_solver_handles_mixed_parameter_counts_and_regressors():
     data["agents"][9]["plant"] = {"b": 0.5, "theta": [2.0, 0.1], "phi": ["1", "x*v"]}
     data["agents"][2]["controller"] = {"rho": 0.3, "xbar": 2.0}
     topo = parse(data)
-    assert {a.controller.n_params for a in topo.agents} == {1, 2}
+    assert {a.law.n_params for a in topo.agents} == {1, 2}
     got = vectorised.simulate(topo).final_state
     want = reference.simulate(topo).final_state
     assert max_difference(got, want) <= 1e-12

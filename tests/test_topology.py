@@ -128,16 +128,17 @@ def test_xbar_defaults_to_x0_and_gains_to_defaults(write_topology):
     data["agents"][1]["controller"] = {"xbar": 2.0, "rho": 0.5}
     topo = load(write_topology(data))
     a1, a2 = topo.agent("1"), topo.agent("2")
-    assert a1.controller.xbar == a1.x0 == 1.0
-    assert a1.controller.gains.rho == 0.1 and a2.controller.gains.rho == 0.5
+    assert a1.law.xbar == a1.state0[0] == 1.0
+    assert a1.law.gains.rho == 0.1 and a2.law.gains.rho == 0.5
 
 
 def test_controller_spec_carries_no_hidden_plant_parameters():
     topo = load(FIRST)
-    spec = topo.agent("2").controller
-    fields = set(vars(spec))
+    law = topo.agent("2").law
+    fields = set(vars(law)) | set(law.values) | set(law.interface.public)
     assert not fields & {"b", "theta"}
-    assert spec.xbar == 2.0 and spec.n_params == 1
+    assert "plant" not in fields
+    assert law.xbar == 2.0 and law.n_params == 1
     assert topo.agent("2").plant.b == -2.0
 
 

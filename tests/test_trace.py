@@ -20,6 +20,12 @@ from agentd.formats.topology import Limits, load, parse, with_overrides
 from conftest import FIRST, SECOND
 
 
+def received(agent, nx, nv) -> list[tuple]:
+    """In-neighbours' stage values (step, stage, *output) as a node hands them over."""
+    size = len(agent.plant.outputs)
+    return [(0, 0, x, v)[:2 + size] for x, v in zip(nx, nv, strict=True)]
+
+
 def bits(values) -> list[bytes]:
     return [struct.pack("<d", v) for v in values]
 
@@ -30,8 +36,7 @@ def run(topo, traced: bool) -> dict:
     MemoryNetwork(nodes).run()
     out = {}
     for i, node in nodes.items():
-        columns = [c for b in node.take_batches() for c in (*b.columns.values(),
-                                                            b.theta_hat)]
+        columns = [c for b in node.take_batches() for c in b.columns.values()]
         out[i] = bits(node.state) + [bytes(memoryview(c)) for c in columns]
     return out
 
@@ -73,10 +78,10 @@ def test_every_stage_function_is_traced_and_agrees_on_random_inputs():
                 y = [rng.uniform(-5, 5) for _ in fast.y]
                 nx = [rng.uniform(-5, 5) for _ in weights]
                 nv = [rng.uniform(-5, 5) for _ in weights]
-                d1, s1 = fast._derivative(y, nx, nv)
-                d2, s2 = slow._derivative(y, nx, nv)
+                d1, s1 = fast._derivative(0.0, y, received(a, nx, nv))
+                d2, s2 = slow._derivative(0.0, y, received(a, nx, nv))
                 assert bits(d1) + bits(s1) == bits(d2) + bits(s2)
-                assert bits(fast._derivative_k(y, nx, nv)) == bits(d2)
+                assert bits(fast._derivative_k(0.0, y, received(a, nx, nv))) == bits(d2)
                 ks = [[rng.uniform(-5, 5) for _ in y] for _ in range(4)]
                 assert bits(fast._combine(y, ks)) == bits(slow._combine(y, ks))
                 for s in (1, 2, 3):
@@ -89,8 +94,8 @@ def test_non_finite_values_propagate_as_in_the_laws():
     fast = build_integrator(a, [1.0, 2.0], 0.01)
     slow = build_integrator(a, [1.0, 2.0], 0.01, traced=False)
     for y in ([math.inf, 0, 0, 0], [0, math.nan, 0, 0], [1e308, 1e308, 1e308, 1e308]):
-        d1, _ = fast._derivative(y, [0.0, 0.0], [0.0, 0.0])
-        d2, _ = slow._derivative(y, [0.0, 0.0], [0.0, 0.0])
+        d1, _ = fast._derivative(0.0, y, received(a, [0.0, 0.0], [0.0, 0.0]))
+        d2, _ = slow._derivative(0.0, y, received(a, [0.0, 0.0], [0.0, 0.0]))
         assert [repr(v) for v in d1] == [repr(v) for v in d2]
 
 
@@ -143,10 +148,10 @@ def test_a_domain_error_in_a_raw_helper_gives_the_safe_helpers_nan():
                 y = [x, *(rng.uniform(-2, 2) for _ in fast.y[1:])]
                 nx = [rng.uniform(-2, 2) for _ in weights]
                 nv = [rng.uniform(-2, 2) for _ in weights]
-                d1, s1 = fast._derivative(y, nx, nv)
-                d2, s2 = slow._derivative(y, nx, nv)
+                d1, s1 = fast._derivative(0.0, y, received(a, nx, nv))
+                d2, s2 = slow._derivative(0.0, y, received(a, nx, nv))
                 assert [repr(v) for v in (*d1, *s1)] == [repr(v) for v in (*d2, *s2)]
-                assert ([repr(v) for v in fast._derivative_k(y, nx, nv)]
+                assert ([repr(v) for v in fast._derivative_k(0.0, y, received(a, nx, nv))]
                         == [repr(v) for v in d2])
                 fell_back += any(math.isnan(v) for v in d1)
             assert fell_back >= 2                    # the domain errors were hit

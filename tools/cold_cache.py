@@ -52,13 +52,13 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
     topo = load(PAPER_CASE_1)
     node = build_node(topo, AGENT)
     nbrs = node.neighbours
-    records = {j: [wire.encode_stage(j, *divmod(t, STAGES), 0.1, 0.0) for t in range(points + 1)]
-               for j in nbrs}
-    values = [StageValue(*divmod(t, STAGES), 0.1, 0.0) for t in range(points + 1)]
+    records = {j: [wire.encode_stage(j, *divmod(t, STAGES), 0.1) for t in range(points + 1)]
+               for j in nbrs}                           # case 1: the output is (x,)
+    values = [StageValue(*divmod(t, STAGES), 0.1) for t in range(points + 1)]
     outgoing, deliver, missing, advance = node.outgoing, node.deliver, node.missing, node.advance
     encode, decode = wire.encode_stage, wire.decode_stage
     integ = node.integrator
-    xs, vs = [0.1] * len(nbrs), [0.0] * len(nbrs)
+    received = [StageValue(0, 0, 0.1)] * len(nbrs)
     evict = _evictor(evict_mb)
     clock, spent = time.perf_counter, 0.0
     for k in range(points):
@@ -68,9 +68,9 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
         if part == "point":
             value = outgoing()
             if value is not None:
-                encode(AGENT, value.step, value.stage, value.x, value.v)
+                encode(AGENT, *value)
             for j in nbrs:
-                deliver(j, decode(records[j][k], j))
+                deliver(j, decode(records[j][k], j, 1))
             missing()
             advance()
         elif part == "node":
@@ -81,11 +81,11 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
             advance()
         elif part == "codec":
             for j in nbrs:
-                decode(records[j][k], j)
-            encode(AGENT, *divmod(k, STAGES), 0.1, 0.0)
+                decode(records[j][k], j, 1)
+            encode(AGENT, *divmod(k, STAGES), 0.1)
         elif part == "integrator":
             integ.stage_output()
-            integ.advance(xs, vs)
+            integ.advance(received)
         else:
             raise ValueError(f"unknown part {part!r}")
         spent += clock() - t0

@@ -113,7 +113,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     inbox: queue.SimpleQueue = queue.SimpleQueue()
 
     def deliver(payload: bytes) -> None:          # asyncio mode, on the loop
-        pending.add(wire.decode_stage(payload, sender).step)
+        pending.add(wire.decode_stage(payload, sender, len(OUTPUT)).step)
         future = wake["future"]
         if future is not None and not future.done():
             future.set_result(None)
@@ -140,14 +140,14 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
 
     def on_zenoh_thread(raw: bytes) -> None:      # direct mode: the round on Zenoh's thread
         with direct["lock"]:
-            pending.add(wire.decode_stage(raw, sender).step)
+            pending.add(wire.decode_stage(raw, sender, len(OUTPUT)).step)
             while direct["next"] in pending and not direct["done"].is_set():
                 pending.discard(direct["next"])
                 direct["next"] += 1
                 if direct["next"] == rounds:
                     direct["done"].set()
                 else:
-                    pub.put(wire.encode_stage(me, direct["next"], 0, 1.0, 0.0))
+                    pub.put(wire.encode_stage(me, direct["next"], 0, *OUTPUT))
 
     token = session.liveliness().declare_token(f"floor/{run}/ready/{i}")
     wait_for_members(session, run, n, only=neighbours)
@@ -156,7 +156,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
 
     def blocking() -> None:
         for r in range(rounds):
-            pub.put(wire.encode_stage(me, r, 0, 1.0, 0.0))
+            pub.put(wire.encode_stage(me, r, 0, *OUTPUT))
             for j, lane, seen in lanes:          # block on the first lane still missing r
                 while r not in seen:
                     if recv == "ring-poll":
@@ -167,13 +167,13 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
                     else:
                         raw = lane.recv().payload.to_bytes() if recv != "queue" \
                             else inbox.get()
-                    seen.add(wire.decode_stage(raw, j).step)
+                    seen.add(wire.decode_stage(raw, j, len(OUTPUT)).step)
                     received[0] += 1
                 seen.discard(r)
 
     async def with_asyncio() -> None:
         for r in range(rounds):
-            pub.put(wire.encode_stage(me, r, 0, 1.0, 0.0))
+            pub.put(wire.encode_stage(me, r, 0, *OUTPUT))
             while r not in pending:
                 wake["future"] = loop.create_future()
                 await wake["future"]
@@ -184,7 +184,7 @@ def member(run: str, i: int, n: int, rounds: int, connect: str, recv: str,
     if recv == "asyncio":
         loop.run_until_complete(with_asyncio())
     elif recv == "direct":
-        pub.put(wire.encode_stage(me, 0, 0, 1.0, 0.0))
+        pub.put(wire.encode_stage(me, 0, 0, *OUTPUT))
         direct["done"].wait()
     else:
         blocking()
@@ -220,6 +220,7 @@ def graph_edges(n: int, graph: str | None) -> tuple[list[str], list[tuple[str, s
 
 
 # Zenoh's low-latency transport (it needs QoS off), as NetworkOptions.tuning.
+OUTPUT = (1.0,)        # the stage value of a paper case 1 agent: its output (x,)
 LOWLATENCY = json.dumps({"transport/unicast/lowlatency": True,
                          "transport/unicast/qos/enabled": False})
 

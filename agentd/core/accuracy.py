@@ -17,9 +17,9 @@ GAIN = 2 ** ORDER / (2 ** ORDER - 1)
 @dataclass(frozen=True)
 class ErrorEstimate:
     dt: float
-    x: float                 # max over agents and t_n of the estimated |error of x_i(t_n)|
-    x_where: tuple[str, float]
-    v: float                 # the same for v_i (0 for first-order agents)
+    x: float                 # max over agents, components and t_n of the estimated
+    x_where: tuple[str, float]  # |error of x_i(t_n)| (the plant's state series x)
+    v: float                 # the same for v_i (0 without a velocity)
     v_where: tuple[str, float]
 
     def dt_for(self, accuracy: float, t_end: float) -> float:
@@ -44,12 +44,14 @@ def estimate(topo: Topology, coarse: Trajectory | None = None) -> ErrorEstimate:
     for signal in ("x", "v"):
         worst, where = 0.0, ("", 0.0)
         for a in topo.agents:
-            c = coarse.samples[a.id].columns[signal]
-            f = fine.samples[a.id].columns[signal]
-            for n, value in enumerate(c):
-                err = abs(value - f[2 * n]) * GAIN
-                if err > worst:
-                    worst, where = err, (a.id, n * topo.settings.dt)
+            keys = [k for s in a.plant.states if s.name == signal for k in s.keys()]
+            for key in keys:
+                c = coarse.samples[a.id].columns[key]
+                f = fine.samples[a.id].columns[key]
+                for n, value in enumerate(c):
+                    err = abs(value - f[2 * n]) * GAIN
+                    if err > worst:
+                        worst, where = err, (a.id, n * topo.settings.dt)
         found[signal] = (worst, where)
     return ErrorEstimate(topo.settings.dt, found["x"][0], found["x"][1], found["v"][0],
                          found["v"][1])

@@ -1,25 +1,23 @@
-"""One agent's closed loop (plant + controller) and its RK4 stage machine.
+"""One agent's closed loop (plant + law, agentd.core.model) and its RK4 stage machine.
 
 Both the centralised reference solver and the distributed agent process drive an
-`AgentIntegrator`: read `stage_output()` (the measured x_i, v_i at the current stage input),
-exchange it with the neighbours, then `advance(...)` with the neighbours' stage outputs.
+`AgentIntegrator`: read `stage_output()` (the plant's output at the current stage input),
+exchange it with the neighbours, then `advance(...)` with the neighbours' stage values.
 Same functions, same order of floating-point operations, hence identical results.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 from collections.abc import Callable, Sequence
+from typing import Any
 
 from agentd.core import rk4
-from agentd.core.control import Controller, Signals
-from agentd.core.plant import SimulatedPlant
-from agentd.core.rk4 import STAGES
+from agentd.core.model import MATH, Law, Plant
+from agentd.core.rk4 import STAGE_OFFSETS, STAGES
 from agentd.core.spec import AgentSpec
-from agentd.core.trace import Tape, placeholders, unpacking
-from agentd.core.vector import weighted_disagreement
+from agentd.core.trace import Sym, Tape, TraceOps, placeholders, unpacking
 
 LAW_ERRORS = (OverflowError, ZeroDivisionError, ValueError)
 """What a law or plant evaluated in floats raises instead of returning inf or nan."""
@@ -35,60 +33,44 @@ class NonFiniteState(ArithmeticError):
 
 
 class AgentDynamics:
-    """Augmented state [plant state (x or x, v), w, theta_hat, zeta] of section 4."""
+    """One agent's closed loop: augmented state [plant state, law state], the plant's
+    output fed to its law with the in-neighbours' outputs, the law's u fed to the plant."""
 
-    def __init__(self, plant: SimulatedPlant, controller: Controller,
-                 in_weights: Sequence[float]) -> None:
-        self.plant, self.controller = plant, controller
+    def __init__(self, plant: Plant, law: Law, in_weights: Sequence[float]) -> None:
+        self.plant, self.law = plant, law
         self.weights = tuple(in_weights)
         self.split = plant.state_size
+        self.output_size = len(plant.outputs)
 
-    def derivative(self, y: Sequence[float], nbr_x: Sequence[float],
-                   nbr_v: Sequence[float], cos: Callable = math.cos
-                   ) -> tuple[list[float], Signals]:
-        plant_state, ctrl_state = y[:self.split], y[self.split:]
-        measured = self.plant.measure(plant_state)
-        xi = weighted_disagreement(measured[0], self.weights, nbr_x)
-        xi_v = (weighted_disagreement(measured[1], self.weights, nbr_v)
-                if self.split == 2 else 0.0)
-        d_ctrl, signals = self.controller.evaluate(ctrl_state, measured, xi, xi_v, cos)
-        d_plant = self.plant.derivative(plant_state, signals.u)
-        return d_plant + d_ctrl, signals
+    def derivative(self, t: float, y: Sequence[float], nbrs: Sequence[Sequence[float]],
+                   ops: Any = MATH) -> tuple[list[float], list[float]]:
+        """d/dt y and the law's signals, from the in-neighbours' outputs `nbrs`."""
+        plant_state, law_state = y[:self.split], y[self.split:]
+        own = self.plant.output(plant_state)
+        d_law, u, signals = self.law.derivative(t, law_state, own, nbrs, self.weights, ops)
+        d_plant = self.plant.derivative(t, plant_state, u, ops)
+        return [*d_plant, *d_law], signals
 
-    def traced(self, state_size: int) -> tuple[Callable[..., tuple[list[float], Signals]],
+    def traced(self, state_size: int) -> tuple[Callable[..., tuple[list[float], list]],
                                                Callable[..., list[float]]]:
-        """`derivative` as one straight-line function (agentd.core.trace): the same floats;
+        """`derivative` as one straight-line function of (t, y, values), `values` the
+        in-neighbours' stage values (step, stage, *output) as received: the same floats;
         and the same function returning the derivative alone (RK4 stages 1-3, which take
-        no sample, need no Signals). The controller's and the plant's regressors are
-        recorded inline, each as its own (agentd.core.expr), or called as opaque functions.
-        Raises Untraceable if the laws do not trace."""
+        no sample, need no signals). Regressors of agentd.core.expr are recorded inline,
+        other ones called as opaque functions. Raises Untraceable if the laws do not
+        trace."""
         tape = Tape()
         y = placeholders(tape, "y", state_size)
-        nbr_x = placeholders(tape, "nx", len(self.weights))
-        nbr_v = placeholders(tape, "nv", len(self.weights))
-        c_spec, p_params = self.controller.spec, self.plant.params
-
-        def recording(phi: Callable, size: int) -> Callable:
-            record = getattr(phi, "record", None)     # a regressor of agentd.core.expr
-            if record is not None:
-                return lambda vals: record(vals, tape.call)
-            return lambda vals: tape.call_vector(phi, vals, size)
-        recorded = AgentDynamics(           # the same classes: a subclass's own laws
-            type(self.plant)(dataclasses.replace(
-                p_params, phi=recording(p_params.phi, len(p_params.theta)))),
-            type(self.controller)(dataclasses.replace(
-                c_spec, phi=recording(c_spec.phi, c_spec.n_params))),
-            self.weights)
-        tape.lines += [unpacking(y, "y"), unpacking(nbr_x, "nbr_x")]
-        if self.split == 2:
-            tape.lines.append(unpacking(nbr_v, "nbr_v"))
-        d, signals = recorded.derivative(y, nbr_x, nbr_v,
-                                         cos=lambda k: tape.call(math.cos, k))
-        # Signals(...) as tuple.__new__(Signals, (...)): the same tuple, without the
-        # namedtuple's Python-level __new__ (half the cost of a Signals per stage).
-        result = (f"{tape.listing(d)}, {tape.bind(tuple.__new__)}({tape.bind(Signals)}, "
-                  f"({tape.listing(signals)[1:-1]},))")
-        params = ["y", "nbr_x", "nbr_v"]
+        t = Sym("t", tape)
+        m = self.output_size
+        nbrs = [placeholders(tape, f"n{j}_", m) for j in range(len(self.weights))]
+        tape.lines.append(unpacking(y, "y"))
+        if nbrs:
+            tape.lines.append(", ".join(f"(_, _, {', '.join(s.name for s in n)},)"
+                                        for n in nbrs) + ", = values")
+        d, signals = self.derivative(t, y, nbrs, TraceOps(tape))
+        result = f"{tape.listing(d)}, {tape.listing(signals)}"
+        params = ["t", "y", "values"]
         return (tape.function("derivative", params, result),
                 tape.function("derivative_k", params, tape.listing(d)))
 
@@ -107,7 +89,8 @@ class AgentIntegrator:
         (self._derivative, self._derivative_k, self._combine,
          self._stage_inputs) = self._stage_functions(traced)
         self._finite = finite_check(len(self.y)) if traced else _all_finite
-        self._measure, self._split = dynamics.plant.measure, dynamics.split
+        self._output, self._split = dynamics.plant.output, dynamics.split
+        self._offsets = tuple(c * dt for c in STAGE_OFFSETS)
 
     def _stage_functions(self, traced: bool) -> tuple[Callable, Callable, Callable,
                                                       tuple[Callable, ...]]:
@@ -116,10 +99,14 @@ class AgentIntegrator:
         the shared functions themselves (if `traced` is False or they do not trace)."""
         dyn, dt, size = self.dynamics, self.dt, len(self.y)
 
-        def derivative_k(y: Sequence[float], nbr_x: Sequence[float],
-                         nbr_v: Sequence[float]) -> list[float]:
-            return dyn.derivative(y, nbr_x, nbr_v)[0]
-        plain = (dyn.derivative, derivative_k, functools.partial(rk4.combine, dt=dt),
+        def derivative(t: float, y: Sequence[float], values: Sequence[Sequence[float]]
+                       ) -> tuple[list[float], list[float]]:
+            return dyn.derivative(t, y, [value[2:] for value in values])
+
+        def derivative_k(t: float, y: Sequence[float], values: Sequence[Sequence[float]]
+                         ) -> list[float]:
+            return derivative(t, y, values)[0]
+        plain = (derivative, derivative_k, functools.partial(rk4.combine, dt=dt),
                  tuple(functools.partial(rk4.stage_input, stage=s, dt=dt)
                        for s in range(rk4.STAGES)))
         if not traced:
@@ -146,31 +133,32 @@ class AgentIntegrator:
             return plain
         return derivative, derivative_k, combine, tuple(inputs)
 
-    def stage_output(self) -> tuple[float, float]:
-        """(x, v) at the current stage input; v is 0.0 for first-order agents."""
+    def stage_output(self) -> tuple[float, ...]:
+        """The plant's output at the current stage input."""
         try:
-            measured = self._measure(self._input[:self._split])
+            out = tuple(self._output(self._input[:self._split]))
         except LAW_ERRORS:
             raise NonFiniteState(self.step, self.step * self.dt) from None
-        x, v = measured[0], (measured[1] if len(measured) > 1 else 0.0)
-        if x - x != 0.0 or v - v != 0.0:          # inf or nan (cheaper than math.isfinite)
-            raise NonFiniteState(self.step, self.step * self.dt)
-        return x, v
+        for c in out:
+            if c - c != 0.0:                  # inf or nan (cheaper than math.isfinite)
+                raise NonFiniteState(self.step, self.step * self.dt)
+        return out
 
-    def advance(self, nbr_x: Sequence[float], nbr_v: Sequence[float],
-                integrate: bool = True) -> Signals | None:
-        """Evaluate the current stage with the neighbours' stage outputs and move on; the
-        signals of stage 0 (the sample's), None at stages 1-3.
+    def advance(self, values: Sequence[Sequence[float]], integrate: bool = True
+                ) -> list[float] | None:
+        """Evaluate the current stage with the in-neighbours' stage values (step, stage,
+        *output) and move on; the law's signals at stage 0 (the sample's), None at 1-3.
 
         With integrate=False only the signals at the current state are computed (used for
         the last sample at t_end); the state does not change.
         """
         stage = self.stage
+        t = self.step * self.dt + self._offsets[stage]
         try:
             if stage and integrate:
-                k, signals = self._derivative_k(self._input, nbr_x, nbr_v), None
+                k, signals = self._derivative_k(t, self._input, values), None
             else:
-                k, signals = self._derivative(self._input, nbr_x, nbr_v)
+                k, signals = self._derivative(t, self._input, values)
                 if not integrate:
                     return signals
         except LAW_ERRORS:
@@ -191,7 +179,6 @@ class AgentIntegrator:
             self.stage = stage
             self._input = self._stage_inputs[stage](self.y, k)
         return signals
-
 
     def snapshot(self) -> dict:
         return {"y": list(self.y), "step": self.step, "stage": self.stage,
@@ -223,6 +210,5 @@ def build_integrator(spec: AgentSpec, in_weights: Sequence[float], dt: float,
                      traced: bool = True) -> AgentIntegrator:
     """The integrator for one agent of a topology, as every runner builds it (`traced`
     False: the laws as written, for tests and benchmarks; the same floats)."""
-    plant, controller = SimulatedPlant(spec.plant), Controller(spec.controller)
-    y0 = [spec.x0, spec.v0][:plant.state_size] + controller.initial_state()
-    return AgentIntegrator(AgentDynamics(plant, controller, in_weights), y0, dt, traced)
+    y0 = [*spec.state0, *spec.law.initial_state()]
+    return AgentIntegrator(AgentDynamics(spec.plant, spec.law, in_weights), y0, dt, traced)

@@ -189,6 +189,7 @@ def compile_vector(texts: Sequence[str], variables: Sequence[str], backend: str 
         return lambda vals: [p(vals) for p in parts]
     phi = _generated(texts, variables) or (lambda vals: [p(vals) for p in parts])
     phi.record = _recorder(texts, variables)
+    phi.size = len(parts)
     return phi
 
 

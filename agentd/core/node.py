@@ -23,19 +23,33 @@ from agentd.core.spec import AgentSpec, RunSettings, Topology
 
 # Why a delivered stage value was dropped: a fixed set, never text chosen by a sender.
 DROP_REASONS = ("stale tag", "tag too far ahead", "duplicate tag", "unknown sender",
-                "conflicting value")
-SNAPSHOT_VERSION = 1
+                "conflicting value", "wrong output size")
+SNAPSHOT_VERSION = 2
 
 
 _new_tuple = tuple.__new__      # tuple.__new__(StageValue, (...)): the same tuple as
                                 # StageValue(...), without its Python-level __new__
 
 
-class StageValue(NamedTuple):
-    step: int
-    stage: int
-    x: float
-    v: float
+class StageValue(tuple):
+    """(step, stage, *output): an agent's plant output at one RK4 stage of one step."""
+
+    __slots__ = ()
+
+    def __new__(cls, step: int, stage: int, *output: float) -> StageValue:
+        return tuple.__new__(cls, (step, stage, *output))
+
+    @property
+    def step(self) -> int:
+        return self[0]
+
+    @property
+    def stage(self) -> int:
+        return self[1]
+
+    @property
+    def output(self) -> tuple[float, ...]:
+        return self[2:]
 
 
 class Conflict(NamedTuple):
@@ -57,8 +71,8 @@ class AgentNode:
         self.neighbours = tuple(j for j, _ in in_neighbours)
         self.integrator = build_integrator(spec, [w for _, w in in_neighbours], settings.dt,
                                            traced)
-        self.n_params = spec.controller.n_params
-        self.log = SampleLog(settings.order, self.n_params)
+        self.log = SampleLog(spec.plant.state_size, spec.series)
+        self._value_size = 2 + len(spec.plant.outputs)     # (step, stage, *output)
         self.final = final_tag(settings.n_steps)
         self.max_lead = max_lead_steps * STAGES
         self.window_size = window_steps * STAGES + 1
@@ -72,7 +86,7 @@ class AgentNode:
         self.drop_reasons = dict.fromkeys(DROP_REASONS, 0)
         self._sent = -1                    # last tag whose own value was handed out
         self._inbox: dict[str, dict[int, StageValue]] = {j: {} for j in self.neighbours}
-        self._held: tuple[list[float], list[float]] = ([], [])
+        self._held: list[StageValue] = []
         # The values used, per neighbour, as a ring indexed by tag (to recognise replays).
         self._used: dict[str, list[StageValue | None]] = {
             j: [None] * self.window_size for j in self.neighbours}
@@ -96,11 +110,11 @@ class AgentNode:
             return None
         self._sent = tag
         try:
-            x, v = self.integrator.stage_output()
+            output = self.integrator.stage_output()
         except NonFiniteState as exc:
             exc.agent = self.id
             raise
-        value = _new_tuple(StageValue, (tag // STAGES, tag % STAGES, x, v))   # StageValue(...)
+        value = _new_tuple(StageValue, (tag // STAGES, tag % STAGES, *output))
         self._window[tag % self.window_size] = value
         return value
 
@@ -109,6 +123,8 @@ class AgentNode:
         slot = self._inbox.get(sender)
         if slot is None:
             return self._drop("unknown sender")
+        if len(value) != self._value_size:
+            return self._drop("wrong output size")
         tag = value.step * STAGES + value.stage
         if tag < self.tag:
             used = self._used[sender][tag % self.window_size]
@@ -168,22 +184,21 @@ class AgentNode:
         if last or self._mask[stage]:
             if self._sent < tag:
                 raise RuntimeError("advance() before the own stage value was handed out")
-            xs, vs = [], []
+            values = []
             slot = tag % self.window_size
             for _, inbox, used in self._lanes:
                 value = used[slot] = inbox.pop(tag)
-                xs.append(value[2])
-                vs.append(value[3])
-            self._held = (xs, vs)
+                values.append(value)
+            self._held = values
         else:
-            xs, vs = self._held
+            values = self._held
         integ = self.integrator
         try:
             if stage:                          # stages 1-3: no sample, never the final point
-                integ.advance(xs, vs)
+                integ.advance(values)
             else:
                 y_n = integ.y
-                signals = integ.advance(xs, vs, not last)
+                signals = integ.advance(values, not last)
         except NonFiniteState as exc:
             exc.agent = self.id
             raise
@@ -243,14 +258,13 @@ class AgentNode:
         return {
             "version": SNAPSHOT_VERSION, "id": self.id, "tag": self.tag, "sent": self._sent,
             "integrator": self.integrator.snapshot(),
-            "inbox": {j: [[t, value.x, value.v] for t, value in sorted(slot.items())]
+            "inbox": {j: [[t, *value[2:]] for t, value in sorted(slot.items())]
                       for j, slot in self._inbox.items()},
-            "held": [list(self._held[0]), list(self._held[1])],
-            "used": {j: [[tag_of(e.step, e.stage), e.x, e.v] for e in self._recent(ring)]
+            "held": [list(value) for value in self._held],
+            "used": {j: [[tag_of(e.step, e.stage), *e[2:]] for e in self._recent(ring)]
                      for j, ring in self._used.items()},
-            "window": self._recent(self._window),
+            "window": [list(e) for e in self._recent(self._window)],
             "log": {k: list(c) for k, c in log.columns.items()},
-            "log_theta_hat": list(log.theta_hat),
             "batch_first": self._batch_first,
             "dropped": self.dropped, "drop_reasons": dict(self.drop_reasons),
         }
@@ -270,22 +284,20 @@ class AgentNode:
                              f"{SNAPSHOT_VERSION})")
         self.tag, self._sent = snap["tag"], snap["sent"]
         self.integrator.restore(snap["integrator"])
-        self._inbox = {j: {t: StageValue(*divmod(t, STAGES), x, v)
-                           for t, x, v in snap["inbox"][j]} for j in self.neighbours}
-        self._held = (list(snap["held"][0]), list(snap["held"][1]))
+        self._inbox = {j: {t: StageValue(*divmod(t, STAGES), *out)
+                           for t, *out in snap["inbox"][j]} for j in self.neighbours}
+        self._held = [StageValue(*value) for value in snap["held"]]
         size = self.window_size
         self._used = {j: [None] * size for j in self.neighbours}
         for j in self.neighbours:
-            for tag, x, v in snap["used"][j]:
-                self._used[j][tag % size] = StageValue(*divmod(tag, STAGES), x, v)
+            for tag, *out in snap["used"][j]:
+                self._used[j][tag % size] = StageValue(*divmod(tag, STAGES), *out)
         self._window = [None] * size
-        for step, stage, x, v in snap["window"]:
-            self._window[(step * STAGES + stage) % size] = StageValue(step, stage, x, v)
+        for step, stage, *out in snap["window"]:
+            self._window[(step * STAGES + stage) % size] = StageValue(step, stage, *out)
         for k, col in self.log.columns.items():
             del col[:]
             col.extend(snap["log"][k])
-        del self.log.theta_hat[:]
-        self.log.theta_hat.extend(snap["log_theta_hat"])
         self._batch_first = snap["batch_first"]
         self.dropped = snap["dropped"]
         self.drop_reasons = {**dict.fromkeys(DROP_REASONS, 0), **snap["drop_reasons"]}

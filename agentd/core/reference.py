@@ -26,7 +26,8 @@ def simulate(topo: Topology, faults: Faults | None = None) -> Trajectory:
     MemoryNetwork(nodes, faults).run()
     logs = {}
     for i, node in nodes.items():
-        logs[i] = SampleLog(topo.settings.order, node.n_params)
+        spec = topo.agent(i)
+        logs[i] = SampleLog(spec.plant.state_size, spec.series)
         for batch in node.take_batches():
             logs[i].extend(batch)
     return Trajectory(topo, logs, {i: node.state for i, node in nodes.items()})

@@ -4,29 +4,51 @@ takes it as it is. No file format, no I/O."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
-from agentd.core.control import ControllerSpec
-from agentd.core.graph import Graph, consensus_point
-from agentd.core.plant import PlantParams
+from agentd.core.graph import Graph
+from agentd.core.model import Law, Plant, Series, series_of
 
 COUPLINGS = ("exact", "hold")
 RESTART_POLICIES = ("never", "on-failure")
 
 
 @dataclass(frozen=True)
+class ModelName:
+    """A plug-in as the topology names it, and where it comes from (registry)."""
+
+    name: str
+    distribution: str = ""
+    version: str = ""
+
+
+@dataclass(frozen=True)
 class AgentSpec:
     id: str
-    x0: float
-    v0: float
-    plant: PlantParams          # hidden parameters: only the simulated plant gets these
-    controller: ControllerSpec  # what the controller may know
-    phi_text: tuple[str, ...]
+    state0: tuple[float, ...]   # the plant's initial state
+    plant: Plant                # with its hidden parameters: the simulated plant only
+    law: Law                    # built from the plant's Interface, never its parameters
+    plant_name: ModelName = ModelName("nonlinear")
+    law_name: ModelName = ModelName("psillakis")
+
+    @property
+    def output0(self) -> tuple[float, ...]:
+        return tuple(self.plant.output(self.state0))
+
+    def output_of(self, state: Sequence[float]) -> tuple[float, ...]:
+        """The plant's output from an augmented state [plant state, law state]."""
+        return tuple(self.plant.output(list(state[:self.plant.state_size])))
+
+    @property
+    def series(self) -> tuple[Series, ...]:
+        """Every recorded per-step series, in sample order."""
+        return series_of(self.plant, self.law)
 
 
 @dataclass(frozen=True)
 class RunSettings:
-    order: int
+    order: int                      # the default order of the agents' plants
     dt: float
     t_end: float
     tolerance: float
@@ -63,6 +85,7 @@ class Topology:
     agents: tuple[AgentSpec, ...]
     graph: Graph
     hosts: tuple[HostSpec, ...] = ()   # empty: no [hosts] table (one host runs everything)
+    effective: str = ""                # the file's data after overrides, as TOML
 
     def host(self, name: str) -> HostSpec | None:
         return next((h for h in self.hosts if h.name == name), None)
@@ -76,6 +99,27 @@ class Topology:
                 return a
         raise KeyError(agent_id)
 
-    def predicted_consensus(self) -> float:
-        return consensus_point(self.graph, [a.controller.xbar for a in self.agents],
-                               [a.controller.gains.rho for a in self.agents])
+    @property
+    def outputs(self) -> tuple[str, ...]:
+        """The output's component names (every agent's plant has the same)."""
+        return tuple(self.agents[0].plant.outputs)
+
+    def common_law(self) -> type[Law] | None:
+        kinds = {type(a.law) for a in self.agents}
+        return kinds.pop() if len(kinds) == 1 else None
+
+    def predicted_outputs(self, t: float | None = None) -> list[float] | None:
+        """The point every agent's output is predicted to reach at t (default t_end), by
+        the agents' common law (Law.predicted); None without a common law or a theory."""
+        from agentd.core.graph import omega
+        law = self.common_law()
+        if law is None:
+            return None
+        t = self.settings.t_end if t is None else t
+        return law.predicted([a.law for a in self.agents], [float(w) for w in omega(self.graph)],
+                             [a.output0 for a in self.agents], t)
+
+    def predicted_consensus(self) -> float | None:
+        """The predicted point of the first output component (x): the paper's."""
+        point = self.predicted_outputs()
+        return None if point is None else point[0]

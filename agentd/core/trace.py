@@ -168,3 +168,27 @@ def placeholders(tape: Tape, prefix: str, size: int) -> list[Sym]:
 def unpacking(names: Sequence[Sym], source: str) -> str:
     """`a, b, = source` (checks the length, as the laws' strict zips do)."""
     return ", ".join(n.name for n in names) + ", = " + source
+
+
+class TraceOps:
+    """The arithmetic namespace of agentd.core.model for a tape: each function is recorded
+    as a call of math's, a regressor of agentd.core.expr inline (its `record`), any other
+    regressor as one opaque call."""
+
+    pi, e = math.pi, math.e
+
+    def __init__(self, tape: Tape) -> None:
+        self._tape = tape
+        for name in ("sin", "cos", "tan", "exp", "log", "sqrt", "tanh", "atan", "sinh",
+                     "cosh"):
+            fn = getattr(math, name)
+            setattr(self, name, lambda k, fn=fn: tape.call(fn, k))
+
+    def regressor(self, phi: Callable, values: Sequence[object]) -> list:
+        record = getattr(phi, "record", None)
+        if record is not None:
+            return record(values, self._tape.call)
+        size = getattr(phi, "size", None)
+        if size is None:
+            raise Untraceable("a regressor of unknown size")
+        return self._tape.call_vector(phi, values, size)

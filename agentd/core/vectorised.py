@@ -1,9 +1,11 @@
 """Centralised solver over numpy arrays, for large N (10^3 .. 10^5 agents).
 
-The same law functions as every other runner (control.first_order_law / second_order_law,
-plant.plant_derivative, rk4.stage_input / combine), called on arrays that hold one entry per
-agent. Agents are grouped by their number of parameters l_i (arrays need equal shapes) and
-regressors by expression. The coupling xi = L x is a sparse product over the edge list
+The same law functions as every other runner (laws.psillakis.first_order_law /
+second_order_law, plants.nonlinear.plant_derivative, rk4.stage_input / combine), called on
+arrays that hold one entry per agent. It solves the paper's law on the paper's plants only
+and refuses any other (`Unsupported`): the per-agent solver runs every law. Agents are
+grouped by their number of parameters l_i (arrays need equal shapes) and regressors by
+expression. The coupling xi = L x is a sparse product over the edge list
 (numpy.bincount: no scipy needed). Results agree with the per-agent reference solver to
 rounding (numpy's transcendental functions and summation order differ from math's), so the
 bit-for-bit checks use agentd.reference; this solver is for speed and what-ifs.
@@ -17,11 +19,38 @@ from itertools import groupby
 import numpy as np
 
 from agentd.core import rk4
-from agentd.core.control import GAIN_NAMES, Gains, first_order_law, second_order_law
 from agentd.core.expr import compile_vector
-from agentd.core.plant import plant_derivative
+from agentd.core.laws.psillakis import (
+    GAIN_NAMES,
+    NUSSBAUM,
+    Gains,
+    Psillakis,
+    first_order_law,
+    second_order_law,
+)
+from agentd.core.model import numpy_ops
+from agentd.core.plants.nonlinear import NonlinearPlant, plant_derivative
 from agentd.core.schedule import EXCHANGES
 from agentd.core.spec import Topology
+
+
+class Unsupported(ValueError):
+    """A topology this solver cannot vectorise (another law or plant than the paper's)."""
+
+
+def check(topo: Topology) -> None:
+    """Unsupported unless every agent runs psillakis on the nonlinear plant with one
+    Nussbaum function."""
+    others = sorted({f"{a.law_name.name} on {a.plant_name.name}" for a in topo.agents
+                     if not (isinstance(a.law, Psillakis)
+                             and isinstance(a.plant, NonlinearPlant))})
+    if others:
+        raise Unsupported("the vectorised solver runs law psillakis on plant nonlinear "
+                          f"only, not {', '.join(others)} (use --solver reference)")
+    if any(tuple(a.law.phi_text) != tuple(a.plant.values["phi"]) for a in topo.agents):
+        raise Unsupported("the vectorised solver needs the law's regressor to be the plant's")
+    if len({a.law.values["nussbaum"] for a in topo.agents}) > 1:
+        raise Unsupported("the vectorised solver needs one Nussbaum function for all agents")
 
 
 @dataclass
@@ -58,7 +87,7 @@ def _solver_order(topo: Topology) -> list[int]:
     """Agents sorted by (l_i, regressor) so that every group is a contiguous slice."""
     agents = topo.agents
     return sorted(range(len(agents)),
-                  key=lambda k: (agents[k].controller.n_params, agents[k].phi_text, k))
+                  key=lambda k: (agents[k].law.n_params, agents[k].law.phi_text, k))
 
 
 def _groups(topo: Topology, order_: list[int]) -> list[_Group]:
@@ -66,32 +95,32 @@ def _groups(topo: Topology, order_: list[int]) -> list[_Group]:
     variables = ("x",) if order == 1 else ("x", "v")
     groups: list[_Group] = []
     start = 0
-    for n_params, members in groupby(order_, key=lambda k: topo.agents[k].controller.n_params):
+    for n_params, members in groupby(order_, key=lambda k: topo.agents[k].law.n_params):
         agents = [topo.agents[k] for k in members]
         regressors, lo = [], 0
-        for texts, same in groupby(agents, key=lambda a: a.phi_text):
+        for texts, same in groupby(agents, key=lambda a: a.law.phi_text):
             hi = lo + len(list(same))
             regressors.append((slice(lo, hi), compile_vector(texts, variables, "numpy")))
             lo = hi
-        gains = Gains(*(np.array([getattr(a.controller.gains, f) for a in agents])
+        gains = Gains(*(np.array([getattr(a.law.gains, f) for a in agents])
                         for f in GAIN_NAMES))
         stop = start + len(agents)
         groups.append(_Group(
             slice(start, stop), n_params, regressors, np.array([a.plant.b for a in agents]),
             [np.array([a.plant.theta[p] for a in agents]) for p in range(n_params)],
-            np.array([a.controller.xbar for a in agents]), gains))
+            np.array([a.law.xbar for a in agents]), gains))
         start = stop
     return groups
 
 
 def _initial(topo: Topology, order_: list[int], g: _Group) -> list[np.ndarray]:
     agents = [topo.agents[k] for k in order_[g.index]]
-    rows = [np.array([a.x0 for a in agents])]
+    rows = [np.array([a.state0[0] for a in agents])]
     if topo.settings.order == 2:
-        rows.append(np.array([a.v0 for a in agents]))
+        rows.append(np.array([a.state0[1] for a in agents]))
     rows.append(np.zeros(len(agents)))                                     # w(0) = 0
-    rows += [np.array([a.controller.theta_hat0[p] for a in agents]) for p in range(g.n_params)]
-    rows.append(np.array([a.controller.zeta0 for a in agents]))
+    rows += [np.array([a.law.theta_hat0[p] for a in agents]) for p in range(g.n_params)]
+    rows.append(np.array([a.law.zeta0 for a in agents]))
     return rows
 
 
@@ -106,18 +135,18 @@ def _regressor(g: _Group, measured: list[np.ndarray]) -> list[np.ndarray]:
 
 
 def _derivative(order: int, g: _Group, y: list[np.ndarray], xi: np.ndarray,
-                xi_v: np.ndarray | None) -> list[np.ndarray]:
+                xi_v: np.ndarray | None, n_of) -> list[np.ndarray]:
     split = order
     measured = y[:split]
     w, theta_hat, zeta = y[split], y[split + 1:-1], y[-1]
     phi = _regressor(g, measured)
     if order == 1:
         d_ctrl, sig = first_order_law(w, theta_hat, zeta, measured[0], xi, phi, g.xbar, g.gains,
-                                      cos=np.cos)
+                                      n_of)
     else:
         d_ctrl, sig = second_order_law(w, theta_hat, zeta, measured[0], measured[1], xi, xi_v,
-                                       phi, g.xbar, g.gains, cos=np.cos)
-    return plant_derivative(order, g.b, g.theta, phi, measured, sig.u) + d_ctrl
+                                       phi, g.xbar, g.gains, n_of)
+    return plant_derivative(order, g.b, g.theta, phi, measured, sig[3]) + d_ctrl
 
 
 @dataclass
@@ -127,6 +156,12 @@ class Result:
 
 
 def simulate(topo: Topology) -> Result:
+    check(topo)
+    ops = numpy_ops()
+    nussbaum = NUSSBAUM[topo.agents[0].law.values["nussbaum"]]
+
+    def n_of(k: np.ndarray) -> np.ndarray:
+        return nussbaum(k, ops)
     s = topo.settings
     order, dt = s.order, s.dt
     order_ = _solver_order(topo)
@@ -153,7 +188,7 @@ def simulate(topo: Topology) -> Result:
                 for g, d, y_in, k in zip(groups, degrees, inputs, ks, strict=True):
                     xi = d * y_in[0] - pulled_x[g.index]
                     xi_v = d * y_in[1] - pulled_v[g.index] if order == 2 else None
-                    k.append(_derivative(order, g, y_in, xi, xi_v))
+                    k.append(_derivative(order, g, y_in, xi, xi_v, n_of))
             ys = [rk4.combine(y, k, dt) for y, k in zip(ys, ks, strict=True)]
     final: dict[str, list[float]] = {}
     for g, y in zip(groups, ys, strict=True):

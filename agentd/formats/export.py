@@ -1,10 +1,11 @@
-"""A recording as one table: a row per (agent, step), a column per signal (CSV or Parquet,
-through the Arrow tables rerun-sdk already depends on).
+"""A recording as one table: a row per (agent, step), a column per recorded series (CSV or
+Parquet, through the Arrow tables rerun-sdk already depends on).
 
 Columns: `agent` (string), `step` (int64), `t` (float64 seconds, as recorded: whole
-nanoseconds), then every scalar signal of the run's order (`x`, `v`, `z`, `s`, `zeta`,
-`n_zeta`, `u`; float64, exactly the recorded values), `theta_hat` (l_i = 1) or
-`theta_hat_0 .. theta_hat_{l-1}`, and `dropped`.
+nanoseconds), then every series the run's agents declared, in their sample order (the
+paper's law: `x`, `v`, `z`, `s`, `zeta`, `n_zeta`, `u`, `theta_hat` or `theta_hat_0 ..`;
+a vector series `name_0 .. name_{d-1}`; float64, exactly the recorded values; empty where
+an agent has no such series), and `dropped`.
 """
 
 from __future__ import annotations
@@ -12,7 +13,6 @@ from __future__ import annotations
 import numpy as np
 import pyarrow as pa
 
-from agentd.core.control import signals_of
 from agentd.formats.rrd import Recording
 
 FORMATS = ("csv", "parquet")
@@ -26,26 +26,22 @@ def table(rec: Recording) -> pa.Table:
     facts = rec.run
     if not facts:
         raise ExportError("not an agentd recording (no /run facts)")
-    columns: dict[str, list] = {"agent": [], "step": [], "t": []}
-    names = [(sig.name, sig.entity) for sig in signals_of(int(facts["order"]))]
-    theta_width = max((rec.theta_entities(a) for a in facts["agents"]), key=len, default=[])
-    theta_names = (["theta_hat"] if len(theta_width) <= 1
-                   else [f"theta_hat_{k}" for k in range(len(theta_width))])
-    for name in [n for n, _ in names] + theta_names + ["dropped"]:
-        columns[name] = []
-    for agent in facts["agents"]:
-        key = f"x/{agent}"
-        if key not in rec.series:
+    per_agent = {agent: rec.agent_columns(agent) for agent in facts["agents"]}
+    names: dict[str, None] = {}
+    for pairs in per_agent.values():
+        names.update((k, None) for k, _ in pairs)
+    columns: dict[str, list] = {"agent": [], "step": [], "t": [], **{n: [] for n in names},
+                                "dropped": []}
+    for agent, pairs in per_agent.items():
+        if not pairs or pairs[0][1] not in rec.series:
             continue
-        steps = rec.steps(key)
+        steps = rec.steps(pairs[0][1])
         columns["agent"].append(np.full(len(steps), agent, dtype=object))
         columns["step"].append(steps)
-        columns["t"].append(rec.times[key])
-        for name, entity in names:
-            columns[name].append(_aligned(rec, f"{entity}/{agent}", steps))
-        thetas = rec.theta_entities(agent)
-        for k, name in enumerate(theta_names):
-            columns[name].append(_aligned(rec, thetas[k], steps) if k < len(thetas)
+        columns["t"].append(rec.times[pairs[0][1]])
+        mine = dict(pairs)
+        for name in names:
+            columns[name].append(_aligned(rec, mine[name], steps) if name in mine
                                  else np.full(len(steps), np.nan))
         columns["dropped"].append(_aligned(rec, f"dropped/{agent}", steps))
     return pa.table({name: pa.array(np.concatenate(parts) if parts else [])

@@ -1,8 +1,10 @@
 """The paper's figures from a recording, with matplotlib (an optional extra: `.[plot]`).
 
-Figures (one file each, plus `overview`): positions x_i(t), velocities v_i(t) (order 2),
-estimates theta_hat_i(t), Nussbaum parameters zeta_i(t), the consensus error
-|x_i(t) - omega^T xbar| on a log axis, and the graph. One fixed colour per agent (the
+Figures (one file each, plus `overview`): one per series the run's agents declared (for
+the paper's law: positions x_i(t), velocities v_i(t) (order 2), estimates theta_hat_i(t),
+Nussbaum parameters zeta_i(t), gains N(zeta_i), inputs u_i, errors z_i, s_i), the consensus
+error |x_i(t) - x*(t)| on a log axis where the law predicts a point (x* dashed on the
+positions), the paths in the plane for planar agents, and the graph. One fixed colour per agent (the
 recording's, agentd.formats.recording.agent_colour). Given several recordings, each figure
 overlays them: solid lines for the first, dashed, dotted, ... for the others. Headless
 (Agg backend).
@@ -36,25 +38,58 @@ def _pyplot():
     return plt
 
 
-PANELS = [
-    # name, title, y label, entity prefix, order needed, log axis
-    ("positions", "positions $x_i(t)$", "$x_i$", "x", 1, False),
-    ("velocities", "velocities $v_i(t)$", "$v_i$", "v", 2, False),
-    ("estimates", r"estimates $\hat\theta_i(t)$", r"$\hat\theta_i$", "theta_hat", 1, False),
-    ("nussbaum", r"Nussbaum parameters $\zeta_i(t)$", r"$\zeta_i$", "zeta", 1, False),
-    ("consensus_error", r"consensus error $|x_i(t) - \omega^T \bar x|$",
-     r"$|x_i - \omega^T \bar x|$", "x", 1, True),
-]
+# The paper's figures, named: (file name, title, y label) by entity prefix. Any other
+# declared series gets a panel named after its entity.
+KNOWN = {
+    "x": ("positions", "positions $x_i(t)$", "$x_i$"),
+    "v": ("velocities", "velocities $v_i(t)$", "$v_i$"),
+    "theta_hat": ("estimates", r"estimates $\hat\theta_i(t)$", r"$\hat\theta_i$"),
+    "zeta": ("nussbaum", r"Nussbaum parameters $\zeta_i(t)$", r"$\zeta_i$"),
+    "N_zeta": ("nussbaum_gain", r"Nussbaum gains $N(\zeta_i(t))$", r"$N(\zeta_i)$"),
+    "u": ("inputs", "control inputs $u_i(t)$", "$u_i$"),
+    "z": ("pi_errors", "PI consensus errors $z_i(t)$", "$z_i$"),
+    "s": ("filtered_errors", "filtered errors $s_i(t)$", "$s_i$"),
+}
+ERROR = ("consensus_error", r"consensus error $|x_i(t) - x^*(t)|$", r"$|x_i - x^*|$")
+PLANE = ("plane", "paths in the plane $(x_{i,0}, x_{i,1})$", "$x_{i,1}$")
+
+
+def panels(rec: Recording) -> list[tuple[str, str, str, str]]:
+    """(file name, title, y label, entity prefix) of every figure of a recording: one per
+    declared series, the consensus error where the law predicts a point, the plane for
+    planar agents."""
+    prefixes = list(dict.fromkeys(e.split("/")[0] for e in rec.run.get("series", [])))
+    out = [(*KNOWN.get(p, (_file_name(p), f"${p}_i(t)$", f"${p}_i$")), p) for p in prefixes]
+    if rec.run.get("predicted_outputs"):
+        out.append((*ERROR, "x"))
+    if any(e.startswith("x/") and e.endswith("/1") and e.count("/") == 2
+           for e in rec.run.get("series", [])) and "x" in prefixes:
+        out.append((*PLANE, "plane"))
+    return out
+
+
+def _file_name(prefix: str) -> str:
+    return "".join(c if c.isalnum() or c in "_-" else "_" for c in prefix) or "series"
 
 
 def _series(rec: Recording, prefix: str, agent: str) -> list[tuple[str, np.ndarray, np.ndarray]]:
-    """(label suffix, t, values) of one agent's entity (theta_hat may be a vector)."""
-    path = f"{prefix}/{agent}"
-    if path in rec.series:
-        return [("", rec.times[path], rec.values(path))]
-    parts = sorted((p for p in rec.series if p.startswith(path + "/")),
-                   key=lambda p: int(p.rsplit("/", 1)[1]))
-    return [(f"[{p.rsplit('/', 1)[1]}]", rec.times[p], rec.values(p)) for p in parts]
+    """(label suffix, t, values) of one agent's series (a vector: one per component)."""
+    out = []
+    for entity in rec.agent_series(agent):
+        parts = entity.split("/")
+        if parts[0] == prefix and entity in rec.series:
+            suffix = f"[{parts[2]}]" if len(parts) == 3 else ""
+            out.append((suffix, rec.times[entity], rec.values(entity)))
+    return out
+
+
+def _predicted(facts: dict, t: np.ndarray, k: int) -> np.ndarray:
+    """The predicted point of output component k at times t: affine in t between the
+    recorded values at 0 and t_end (constant for psillakis and linear-consensus, the
+    drift t omega^T v(0) for second-order-consensus)."""
+    end = facts["predicted_outputs"][k]
+    start = (facts.get("predicted_start") or facts["predicted_outputs"])[k]
+    return start + (end - start) * t / facts["t_end"]
 
 
 def _panel(ax, name: str, title: str, ylabel: str, prefix: str, log: bool,
@@ -62,20 +97,40 @@ def _panel(ax, name: str, title: str, ylabel: str, prefix: str, log: bool,
     for style, (label, rec) in zip(STYLES * 4, runs, strict=False):
         facts = rec.run
         for k, agent in enumerate(facts["agents"]):
-            for suffix, t, y in _series(rec, prefix, agent):
-                if name == "consensus_error":
-                    y = np.abs(y - facts["predicted"])
+            if name == PLANE[0]:
+                xy = [v for suffix, _, v in _series(rec, "x", agent)][:2]
+                if len(xy) == 2:
+                    tag = f"agent {agent}" + (f" ({label})" if len(runs) > 1 else "")
+                    ax.plot(xy[0], xy[1], style, color=agent_colour(k), linewidth=1.2,
+                            label=tag)
+                    ax.plot(xy[0][-1:], xy[1][-1:], "o", color=agent_colour(k))
+                continue
+            for c, (suffix, t, y) in enumerate(_series(rec, prefix, agent)):
+                if name == ERROR[0]:
+                    y = np.abs(y - _predicted(facts, t, c))
                     y = np.where(y > 0, y, np.nan)          # log axis: exact zeros left out
                 tag = f"agent {agent}{suffix}" + (f" ({label})" if len(runs) > 1 else "")
                 ax.plot(t, y, style, color=agent_colour(k), linewidth=1.2, label=tag)
+        if (prefix == "x" and name != ERROR[0] and facts.get("predicted_outputs")
+                and rec is runs[0][1]):
+            positions = sum(1 for e in rec.agent_series(facts["agents"][0])
+                            if e.split("/")[0] == "x")
+            t = np.array([0.0, facts["t_end"]])
+            for c in range(positions):
+                ax.plot(t, _predicted(facts, t, c), "--", color="0.3", linewidth=1.0,
+                        label="predicted" if c == 0 else None)
         for agent, t, _ in rec.failures:         # the run ends here: say so on the plot
+            if name == PLANE[0]:
+                continue
             k = list(facts["agents"]).index(agent) if agent in facts["agents"] else 0
             ax.axvline(t, color=agent_colour(k), linestyle=(0, (2, 2)), linewidth=1.5,
                        label=f"agent {agent} failed, t = {t:.6g} s"
                              + (f" ({label})" if len(runs) > 1 else ""))
     ax.set_title(title)
-    ax.set_xlabel("time $t$ [s]")
+    ax.set_xlabel("$x_{i,0}$" if name == PLANE[0] else "time $t$ [s]")
     ax.set_ylabel(ylabel)
+    if name == PLANE[0]:
+        ax.set_aspect("equal", adjustable="datalim")
     if log:
         ax.set_yscale("log")
     ax.grid(True, alpha=0.3)
@@ -105,13 +160,10 @@ def _graph(ax, rec: Recording) -> None:
     ax.axis("off")
 
 
-def panels_for(order: int) -> list[tuple]:
-    return [p for p in PANELS if order >= p[4]]
-
-
-def file_names(fmt: str) -> list[str]:
-    """Every file `plot` may write into its directory (for any order)."""
-    return [f"{p[0]}.{fmt}" for p in PANELS] + [f"graph.{fmt}", f"overview.{fmt}"]
+def file_names(runs: list[tuple[str, Recording]], fmt: str) -> list[str]:
+    """Every file `plot` writes into its directory for these recordings."""
+    names = {p[0]: None for _, rec in runs for p in panels(rec)}
+    return [f"{n}.{fmt}" for n in names] + [f"graph.{fmt}", f"overview.{fmt}"]
 
 
 def plot(paths: list[str], out_dir: str | Path, fmt: str = "png") -> list[Path]:
@@ -120,20 +172,27 @@ def plot(paths: list[str], out_dir: str | Path, fmt: str = "png") -> list[Path]:
     return plot_recordings([(p, rrd.checked(p, rrd.read(p))) for p in paths], out_dir, fmt)
 
 
+def _chosen(runs: list[tuple[str, Recording]]) -> list[tuple[str, str, str, str]]:
+    chosen: dict[str, tuple] = {}
+    for _, rec in runs:
+        for p in panels(rec):
+            chosen.setdefault(p[0], p)
+    return list(chosen.values())
+
+
 def plot_recordings(recordings: list[tuple[str, Recording]], out_dir: str | Path,
                     fmt: str = "png") -> list[Path]:
     """`plot` of recordings already read: (path, recording) each."""
     plt = _pyplot()
     runs = [(Path(p).stem, rec) for p, rec in recordings]
-    order = max(int(rec.run["order"]) for _, rec in runs)
     title = " vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs) + failed_note(
         runs)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     written = []
-    for name, ptitle, ylabel, prefix, _, log in panels_for(order):
+    for name, ptitle, ylabel, prefix in _chosen(runs):
         fig, ax = plt.subplots(figsize=(7, 4.2), layout="constrained")
-        _panel(ax, name, ptitle, ylabel, prefix, log, runs)
+        _panel(ax, name, ptitle, ylabel, prefix, name == ERROR[0], runs)
         fig.suptitle(title, fontsize="medium")
         written.append(_save(fig, out / f"{name}.{fmt}", plt))
     fig, ax = plt.subplots(figsize=(4.5, 4.5), layout="constrained")
@@ -151,24 +210,30 @@ def failed_note(runs: list[tuple[str, Recording]]) -> str:
 
 
 def overview(runs: list[tuple[str, Recording]], plt=None):
-    """Every panel and the graph in one figure (the README's picture)."""
+    """Every panel and the graph in one figure (the README's picture), without an empty
+    cell: the last row's panels are widened to fill it."""
     plt = plt or _pyplot()
-    order = max(int(rec.run["order"]) for _, rec in runs)
-    chosen = panels_for(order)
+    chosen = _chosen(runs)
     cells = len(chosen) + 1
-    cols = 2 if cells <= 4 else 3
+    cols = min(3, cells) if cells != 4 else 2
     rows = -(-cells // cols)
-    fig, axes = plt.subplots(rows, cols, figsize=(5.2 * cols, 3.8 * rows), layout="constrained")
-    axes = list(np.ravel(axes))
-    for ax, (name, ptitle, ylabel, prefix, _, log) in zip(axes, chosen, strict=False):
-        _panel(ax, name, ptitle, ylabel, prefix, log, runs)
+    last = cells - cols * (rows - 1)
+    fig = plt.figure(figsize=(5.2 * cols, 3.8 * rows), layout="constrained")
+    grid = fig.add_gridspec(rows, cols * last)
+    axes = []
+    for k in range(cells):
+        row, col = divmod(k, cols)
+        span = cols if row == rows - 1 else last       # the last row: `last` wider cells
+        axes.append(fig.add_subplot(grid[row, col * span:(col + 1) * span]))
+    for ax, (name, ptitle, ylabel, prefix) in zip(axes, chosen, strict=False):
+        _panel(ax, name, ptitle, ylabel, prefix, name == ERROR[0], runs)
     _graph(axes[len(chosen)], runs[0][1])
-    for ax in axes[cells:]:
-        ax.axis("off")
     facts = runs[0][1].run
+    point = facts.get("predicted_outputs") or []
     fig.suptitle(" vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs)
-                 + f": order {facts['order']}, {facts['coupling']} coupling, "
-                   f"dt = {facts['dt']:g} s, $\\omega^T \\bar x$ = {facts['predicted']:.6g}"
+                 + f": {', '.join(facts.get('laws') or ['psillakis'])}, "
+                   f"{facts['coupling']} coupling, dt = {facts['dt']:g} s"
+                 + (f", predicted $x^*$ = {point[0]:.6g}" if point else "")
                  + failed_note(runs))
     return fig
 

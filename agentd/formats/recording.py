@@ -1,8 +1,11 @@
 """Rerun layout of a run: entity paths, the graph, a blueprint like the paper's figures, and
 columnar writes of telemetry batches. Used by the observer and by `agentd simulate --record`.
 
-Entities (one per signal and agent, timelines `sim_time` (seconds) and `step`):
-  /x/<id> /v/<id> /z/<id> /s/<id> /theta_hat/<id>[/<k>] /zeta/<id> /N_zeta/<id> /u/<id>
+Entities (one per declared series and agent, timelines `sim_time` (seconds) and `step`):
+  /<series>/<id> for a scalar, /<series>/<id>/<k> for a vector's components: the plant's
+  state (psillakis on the paper's plants: /x /v), then the law's signals (/z /s /zeta
+  /N_zeta /u /theta_hat); agentd.core.model.Series
+  /plane/<id>    a planar plant's path (x_0, x_1) as a line strip, at the run's end
   /dropped/<id>  malformed wire messages the agent has dropped so far
   /digest/<id>   each telemetry batch's digest and length, at its first step (rrd.read checks)
   /failure/<id>  why the agent failed (TextLog), at the step after its last sample
@@ -19,23 +22,32 @@ import numpy as np
 import rerun as rr
 import rerun.blueprint as rrb
 
-from agentd.core.control import signals_of
 from agentd.core.samples import TelemetryBatch
 from agentd.core.spec import Topology
 from agentd.core.telemetry_check import batch_digest, facts_digest
 
 
-def theta_paths(agent_id: str, n_params: int) -> list[str]:
-    if n_params == 1:
-        return [f"theta_hat/{agent_id}"]
-    return [f"theta_hat/{agent_id}/{k}" for k in range(n_params)]
+def series_columns(topo: Topology, agent_id: str) -> list[tuple[str, str]]:
+    """(sample column, entity path) of every per-step series of one agent, in sample
+    order (what a complete recording must hold)."""
+    out = []
+    for series in topo.agent(agent_id).series:
+        out += zip(series.keys(), series.entities(agent_id), strict=True)
+    return out
 
 
 def signal_paths(topo: Topology, agent_id: str) -> list[str]:
-    """Every per-step entity of one agent (what a complete recording must hold)."""
-    names = [sig.entity for sig in signals_of(topo.settings.order)]
-    n_params = topo.agent(agent_id).controller.n_params
-    return [f"{n}/{agent_id}" for n in names] + theta_paths(agent_id, n_params)
+    """Every per-step entity of one agent, in sample order."""
+    return [entity for _, entity in series_columns(topo, agent_id)]
+
+
+def panels(topo: Topology) -> list[tuple[str, str]]:
+    """(entity prefix, title) of every declared series, first seen first (one panel each)."""
+    seen: dict[str, str] = {}
+    for a in topo.agents:
+        for series in a.series:
+            seen.setdefault(series.entity, series.label)
+    return list(seen.items())
 
 
 # One colour per agent, by its position in the topology, in every panel and every plot
@@ -66,23 +78,31 @@ def _series_view(origin: str, name: str) -> rrb.TimeSeriesView:
 
 
 def blueprint(topo: Topology) -> rrb.Blueprint:
-    """The paper's figures in a 2 x 2 grid over the whole run on the sim_time timeline
-    (positions, velocities or PI errors, estimates, Nussbaum parameters), the other signals
-    and the graph in tabs."""
-    second = topo.settings.order == 2
-    figures = [_series_view("/x", "positions x_i"),
-               _series_view("/v", "velocities v_i") if second
-               else _series_view("/z", "PI errors z_i"),
-               _series_view("/theta_hat", "estimates θ̂_i"),
-               _series_view("/zeta", "Nussbaum ζ_i")]
+    """A panel per declared series over the whole run on the sim_time timeline. For the
+    paper's law, its figures in a 2 x 2 grid (positions, velocities or PI errors,
+    estimates, Nussbaum parameters) and the other signals and the graph in tabs; for
+    another law, its first four series in the grid and the rest in tabs. A planar plant
+    (dim = 2) also gets its paths in the plane."""
+    names = dict(panels(topo))
+    if {"x", "theta_hat", "zeta"} <= set(names):           # psillakis: the paper's figures
+        first = ["x", "v" if "v" in names else "z", "theta_hat", "zeta"]
+    else:
+        first = list(names)[:4]
+    figures = [_series_view(f"/{e}", names[e]) for e in first]
     details = [rrb.GraphView(origin="/graph", name="graph")]
-    if second:
-        details += [_series_view("/z", "z_i"), _series_view("/s", "s_i")]
-    details += [_series_view("/N_zeta", "N(ζ_i)"), _series_view("/u", "u_i"),
-                _series_view("/dropped", "dropped")]
+    if _planar(topo):
+        details.insert(0, rrb.Spatial2DView(
+            origin="/plane", name="paths in the plane",
+            time_ranges=rrb.VisibleTimeRange(TIMELINE, whole_run())))
+    details += [_series_view(f"/{e}", label) for e, label in names.items() if e not in first]
+    details.append(_series_view("/dropped", "dropped"))
     return rrb.Blueprint(rrb.Horizontal(rrb.Grid(*figures, grid_columns=2),
                                         rrb.Tabs(*details), column_shares=[2, 1]),
                          rrb.TimePanel(timeline=TIMELINE), collapse_panels=True)
+
+
+def _planar(topo: Topology) -> bool:
+    return all(a.plant.dim == 2 for a in topo.agents)
 
 
 def _style_series(rec: rr.RecordingStream, topo: Topology) -> None:
@@ -114,23 +134,38 @@ def open_recording(path: str, topo: Topology, run_id: str) -> rr.RecordingStream
 
 
 def run_facts(topo: Topology) -> dict:
-    """What a plot or an export of the recording needs to know about the run (static `/run`)."""
+    """What a plot or an export of the recording needs to know about the run (static
+    `/run`): the laws and plants (name, distribution, version), every agent's series
+    (`<entity>/<id>[/<k>]`, sample order) and its export column, the predicted point
+    (nan: none), and the effective topology (after overrides) as TOML."""
     from agentd.core.graph import omega
     s = topo.settings
+    predicted = topo.predicted_outputs()
     return {"name": topo.name, "order": s.order, "dt": s.dt, "t_end": s.t_end,
             "coupling": s.coupling, "agents": list(topo.graph.ids),
-            "predicted": topo.predicted_consensus(),
-            "omega": [float(w) for w in omega(topo.graph)]}
+            "outputs": list(topo.outputs),
+            "predicted": math.nan if predicted is None else predicted[0],
+            "omega": [float(w) for w in omega(topo.graph)],
+            "laws": sorted({_named(a.law_name) for a in topo.agents}),
+            "plants": sorted({_named(a.plant_name) for a in topo.agents}),
+            "series": [e for a in topo.agents for _, e in series_columns(topo, a.id)],
+            "columns": [k for a in topo.agents for k, _ in series_columns(topo, a.id)],
+            "topology": topo.effective or "?",
+            **({} if predicted is None else {      # (an empty list is not recorded)
+                "predicted_outputs": list(predicted),
+                "predicted_start": list(topo.predicted_outputs(0.0))})}
+
+
+def _named(name) -> str:
+    """"psillakis (agentd 0.2.0)": a plug-in's name, distribution and version."""
+    return f"{name.name} ({name.distribution} {name.version})".replace(" ()", "").strip()
 
 
 def batch_series(topo: Topology, batch: TelemetryBatch) -> list[tuple[str, np.ndarray]]:
     """(entity path, values) of every per-step entity of one telemetry batch."""
     cols = batch.columns
-    out = [(f"{sig.entity}/{batch.agent}", np.frombuffer(cols[sig.name], dtype=np.float64))
-           for sig in signals_of(topo.settings.order)]
-    theta = np.frombuffer(batch.theta_hat, dtype=np.float64).reshape(batch.count, -1)
-    out += [(path, theta[:, k]) for k, path in enumerate(theta_paths(batch.agent,
-                                                                     batch.n_params))]
+    out = [(entity, np.frombuffer(cols[key], dtype=np.float64))
+           for key, entity in series_columns(topo, batch.agent)]
     out.append((f"dropped/{batch.agent}", np.full(batch.count, float(batch.dropped))))
     return out
 
@@ -159,12 +194,14 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
         steps = np.concatenate([np.arange(b.first, b.first + b.count) for b in group])
         nanos = sim_time_ns(times)
         log_digests(rec, topo, group[0].agent,      # before the rows: a writer killed
-                    [(b.first, b.count, batch_digest(b, topo.settings.order).hex())
+                    [(b.first, b.count, batch_digest(b).hex())
                      for b in group if b.failure is None])    # between leaves no row
         series: dict[str, list[np.ndarray]] = {}    # without its digest
         for b in group:
             for path, values in batch_series(topo, b):
                 series.setdefault(path, []).append(values)
+        if _planar(topo):
+            _log_path(rec, topo, group)
         for path, parts in series.items():
             values = np.concatenate(parts)
             have = present.get(path) if present else None
@@ -176,6 +213,22 @@ def log_batches(rec: rr.RecordingStream, topo: Topology, batches: list[Telemetry
                              columns=rr.Scalars.columns(scalars=values[keep]))
             written += len(steps[keep])
     return written
+
+
+def _log_path(rec: rr.RecordingStream, topo: Topology, group: list[TelemetryBatch]) -> None:
+    """A planar agent's path (x_0, x_1) over these batches as one line strip on
+    `/plane/<id>` at their first step (the view shows every strip of the run)."""
+    agent = group[0].agent
+    xy = np.column_stack([np.concatenate([np.frombuffer(b.columns[f"x_{k}"]) for b in group])
+                          for k in (0, 1)])
+    if not len(xy):
+        return
+    index = list(topo.graph.ids).index(agent)
+    rec.set_time("step", sequence=group[0].first)
+    rec.set_time("sim_time", duration=group[0].first * topo.settings.dt)
+    rec.log(f"plane/{agent}", rr.LineStrips2D([xy], colors=[_rgb(agent_colour(index))],
+                                              labels=[f"agent {agent}"]))
+    rec.reset_time()
 
 
 def log_digests(rec: rr.RecordingStream, topo: Topology, agent: str,
@@ -226,8 +279,7 @@ def record_trajectory(path: str, traj) -> int:
     rec = open_recording(path, topo, f"simulate-{topo.name}")
     written = 0
     for agent_id, log in traj.samples.items():
-        batch = TelemetryBatch(agent_id, 0, len(log), log.n_params, True, 0, log.columns,
-                               log.theta_hat)
+        batch = TelemetryBatch(agent_id, 0, len(log), True, 0, log.columns)
         written += log_batch(rec, topo, batch)
     log_contents(rec, dict.fromkeys(traj.samples, 1))
     rec.flush()

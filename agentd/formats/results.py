@@ -3,6 +3,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 from agentd.core.graph import omega
 from agentd.core.spec import Topology
 
@@ -11,10 +13,14 @@ STATUSES = ("ok", "reached", "not-reached", "completed", "failed", "interrupted"
             "bad-input")
 
 
-def final(x: float, v: float, state: list[float] | None) -> dict:
-    """One agent's final state: x, v (0 for first-order agents) and, where this host
-    computed it, the whole augmented state [x, (v), w, theta_hat.., zeta]."""
-    return {"x": x, "v": v, "state": state}
+def final(names: Sequence[str], output: Sequence[float], state: list[float] | None) -> dict:
+    """One agent's final output by component name (the paper's plants: x, and v, 0 for
+    first-order agents) and, where this host computed it, the whole augmented state
+    [plant state, law state] (the paper's law: [x, (v), w, theta_hat.., zeta])."""
+    named = dict(zip(names, output, strict=True))
+    if "x" in named:
+        named.setdefault("v", 0.0)
+    return {**named, "state": state}
 
 
 def document(command: str, topo: Topology, status: str, *, reasons: list[str] | None = None,
@@ -27,14 +33,23 @@ def document(command: str, topo: Topology, status: str, *, reasons: list[str] | 
         "schema": SCHEMA, "command": command, "status": status, "reasons": reasons or [],
         "run": {"name": topo.name, "topology": topo.path, "order": s.order, "dt": s.dt,
                 "t_end": s.t_end, "steps": s.n_steps, "coupling": s.coupling,
-                "agents": list(topo.graph.ids)},
+                "agents": list(topo.graph.ids), "outputs": list(topo.outputs),
+                "laws": plugins_used(topo, "law"), "plants": plugins_used(topo, "plant")},
         "omega": [float(w) for w in omega(topo.graph)],
         "predicted": topo.predicted_consensus(),
         "summary": summary,
         "final_state": final_state or {},
         "agents": agents or {},
+        "effective_topology": topo.effective,
         **extra,
     }
+
+
+def plugins_used(topo: Topology, kind: str) -> list[dict]:
+    """Each law (or plant) the run uses: its name, distribution and version."""
+    names = {a.law_name if kind == "law" else a.plant_name for a in topo.agents}
+    return [{"name": n.name, "distribution": n.distribution, "version": n.version}
+            for n in sorted(names, key=lambda n: n.name)]
 
 
 def bad_input(command: str, topology: str | None, problems: list[str]) -> dict:

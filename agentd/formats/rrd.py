@@ -26,7 +26,10 @@ class RecordingError(ValueError):
 
 # The run facts a plot or an export needs, with their types (static `/run`).
 FACTS = {"name": str, "order": int, "dt": float, "t_end": float, "agents": list,
-         "predicted": float, "omega": list}
+         "predicted": float, "omega": list, "series": list, "columns": list}
+LIST_FACTS = ("agents", "omega", "series", "columns", "predicted_outputs", "predicted_start",
+              "outputs", "laws", "plants")
+"""Run facts that are lists even when they hold one entry."""
 
 
 @dataclass
@@ -48,18 +51,28 @@ class Recording:
         out = {}
         for k, v in self.static.get("run", {}).items():
             if v and isinstance(v[0], list) and v[0]:
-                out[k] = v[0][0] if len(v[0]) == 1 and k not in ("agents", "omega") else v[0]
+                out[k] = v[0][0] if len(v[0]) == 1 and k not in LIST_FACTS else v[0]
+            elif k in LIST_FACTS and v and isinstance(v[0], list):
+                out[k] = []
         return out
+
+    def agent_series(self, agent: str) -> list[str]:
+        """The recorded per-step entities of one agent, in its sample order (the run
+        facts' `series`)."""
+        return [e for e in self.run.get("series", [])
+                if isinstance(e, str) and e.split("/")[1:2] == [agent]]
+
+    def agent_columns(self, agent: str) -> list[tuple[str, str]]:
+        """(export column, entity) of one agent's recorded series, in sample order."""
+        facts = self.run
+        pairs = zip(facts.get("columns", []), facts.get("series", []), strict=False)
+        return [(k, e) for k, e in pairs
+                if isinstance(e, str) and e.split("/")[1:2] == [agent]]
 
     def theta_entities(self, agent: str) -> list[str]:
         """The recorded estimate series of one agent: `theta_hat/<id>`, or
         `theta_hat/<id>/<k>` in k's order for vector estimates."""
-        single = f"theta_hat/{agent}"
-        if single in self.series:
-            return [single]
-        found = [p for p in self.series if p.startswith(single + "/")
-                 and p.rsplit("/", 1)[1].isdigit()]
-        return sorted(found, key=lambda p: int(p.rsplit("/", 1)[1]))
+        return [e for e in self.agent_series(agent) if e.startswith("theta_hat/")]
 
     def steps(self, path: str) -> np.ndarray:
         return self.series[path][0]
@@ -146,7 +159,6 @@ def _damaged_batch(rec: Recording, whole: bool) -> str | None:
     completely, in every signal of its agent; the segments of an unfinished run may end
     anywhere, so there a batch whose rows are not all in is not checked: what is missing
     is missing, never misread. A recording from before digests is not checked."""
-    from agentd.core.control import signals_of
     from agentd.core.telemetry_check import digest, facts_digest
     facts = rec.run
     recorded = rec.static.get("digest/run", {}).get("blake2b")
@@ -165,8 +177,7 @@ def _damaged_batch(rec: Recording, whole: bool) -> str | None:
         return "the list of its batches"
     owned: set[str] = set()
     for agent in map(str, agents):
-        entities = [f"{sig.entity}/{agent}" for sig in signals_of(order)]
-        entities += rec.theta_entities(agent)
+        entities = rec.agent_series(agent)
         owned.update(entities, [f"dropped/{agent}"])
         batches = rec.digests.get(agent, {})
         if whole and len(batches) < counts.get(agent, 0):
@@ -219,8 +230,9 @@ def checked(path: str, rec: Recording) -> Recording:
         if not isinstance(value, kind) or isinstance(value, bool):
             raise RecordingError(f"{path}: not an agentd recording (run fact {name!r} "
                                  "missing or damaged)")
-    if any(not isinstance(a, str) for a in facts["agents"]) or len(facts["omega"]) != len(
-            facts["agents"]):
+    if (any(not isinstance(a, str) for a in facts["agents"])
+            or len(facts["omega"]) != len(facts["agents"])
+            or len(facts["series"]) != len(facts["columns"])):
         raise RecordingError(f"{path}: not an agentd recording (run facts damaged)")
     return rec
 

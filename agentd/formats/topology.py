@@ -11,6 +11,7 @@ import os
 import re
 import stat
 import tomllib
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
@@ -18,10 +19,9 @@ from typing import Any
 import numpy as np
 
 from agentd.core.closed_loop import build_integrator
-from agentd.core.control import GAIN_FILE_NAMES, ControllerSpec, Gains
 from agentd.core.expr import ExpressionError, compile_expression, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
-from agentd.core.plant import PlantParams
+from agentd.core.model import MATH, validate
 from agentd.core.spec import (
     COUPLINGS,
     RESTART_POLICIES,
@@ -35,7 +35,7 @@ ID_PATTERN = re.compile(r"^[A-Za-z0-9_-]{1,64}$")
 # A host name is a certificate's common name and a file name in the keys directory.
 HOST_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,62}$")
 MAX_HOSTS = 256
-GAIN_FIELDS = {file_name: attr for attr, file_name in GAIN_FILE_NAMES.items()}
+DEFAULT_PLANT, DEFAULT_LAW = "nonlinear", "psillakis"   # what a table without a name means
 MIN_DT = 1e-9                 # below this a step is lost in the rounding of t
 MAX_T_END = 1e9               # [s]
 MAX_WEIGHT = 1e6              # edge weights; beyond, omega is numerically meaningless
@@ -136,10 +136,12 @@ class _Checker:
             self.fail(where, prefix + key, f"unknown field (allowed: {', '.join(sorted(allowed))})")
 
 
-def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
-    """Read and validate a topology file; TopologyError lists every problem. Only a
-    regular file of at most limits.max_file_bytes of UTF-8 TOML is read (a FIFO, a device
-    or a directory is refused without being opened)."""
+def load(path: str | Path, limits: Limits = DEFAULT_LIMITS, overrides: Sequence[str] = ()
+         ) -> Topology:
+    """Read and validate a topology file, with `overrides` ("PATH=VALUE", `--set`) applied
+    to its data first; TopologyError lists every problem. Only a regular file of at most
+    limits.max_file_bytes of UTF-8 TOML is read (a FIFO, a device or a directory is refused
+    without being opened)."""
     path = str(path)
     try:
         info = os.stat(path)
@@ -159,8 +161,9 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
     if len(raw) > limits.max_file_bytes:
         raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
     global _last_loaded
-    if _last_loaded is not None and _last_loaded[:3] == (path, raw, limits):
-        return _last_loaded[3]
+    overrides = tuple(overrides)
+    if _last_loaded is not None and _last_loaded[:4] == (path, raw, limits, overrides):
+        return _last_loaded[4]
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -171,16 +174,80 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS) -> Topology:
         raise TopologyError([f"{path}: not valid TOML: {exc}"]) from None
     except (RecursionError, MemoryError):
         raise TopologyError([f"{path}: not valid TOML: nested too deeply"]) from None
+    apply_overrides(data, overrides, path)
     topo = parse(data, path, limits)
-    _last_loaded = (path, raw, limits, topo)
+    _last_loaded = (path, raw, limits, overrides, topo)
     return topo
+
+
+def apply_overrides(data: dict, overrides: Sequence[str], path: str = "<topology>") -> None:
+    """Set each "PATH=VALUE" in the file's data (`--set defaults.gamma=0.2 --set
+    agents.3.x0=1.5 --set agents.2.controller.nussbaum=k2sin`): PATH is dotted; in
+    [[agents]] an entry is named by its id, in other arrays of tables by its index; missing
+    tables are created. VALUE is a TOML value (`1.5`, `[1, 2]`, `"text"`, `true`), or else
+    taken as a string. The data are then validated as the file is; a PATH that leads
+    nowhere is one line each (TopologyError)."""
+    problems = []
+    for item in overrides:
+        key, sep, text = item.partition("=")
+        parts = key.strip().split(".")
+        if not sep or not all(parts):
+            problems.append(f"{path}: --set {item}: must be PATH=VALUE (PATH dotted, e.g. "
+                            "defaults.gamma=0.2)")
+            continue
+        try:
+            value = tomllib.loads(f"v = {text}")["v"]
+        except tomllib.TOMLDecodeError:
+            value = text
+        node: Any = data
+        for depth, part in enumerate(parts):
+            here = ".".join(parts[:depth + 1])
+            last = depth == len(parts) - 1
+            if isinstance(node, list):
+                index = _entry(node, part, parts[depth - 1] if depth else "")
+                if index is None:
+                    problems.append(f"{path}: --set {item}: no entry {part!r} in "
+                                    f"{'.'.join(parts[:depth])} (agents by id, other "
+                                    "arrays by index)")
+                    break
+                if last:
+                    node[index] = value
+                else:
+                    node = node[index]
+            elif isinstance(node, dict):
+                if last:
+                    node[part] = value
+                else:
+                    node = node.setdefault(part, {})
+            else:
+                problems.append(f"{path}: --set {item}: {'.'.join(parts[:depth])} is a "
+                                f"value, not a table")
+                break
+            if not last and not isinstance(node, dict | list):
+                problems.append(f"{path}: --set {item}: {here} is a value, not a table")
+                break
+    if problems:
+        raise TopologyError(problems)
+
+
+def _entry(items: list, part: str, name: str) -> int | None:
+    """The index in an array of tables that `part` names: an agent by its id, else the
+    index itself."""
+    if name == "agents":
+        for k, item in enumerate(items):
+            if isinstance(item, dict) and str(item.get("id")) == part:
+                return k
+        return None
+    if part.isdigit() and int(part) < len(items):
+        return int(part)
+    return None
 
 
 # The last file load() validated: (path, its bytes, limits, the Topology). The same bytes
 # give the same frozen Topology, so it is handed out again without parsing: a launcher's
 # zygote loads the file once and every child it forks inherits this (at 64 agents the
 # parse, ~45 ms each, was a third of a child's start-up CPU). The file is read every time.
-_last_loaded: tuple[str, bytes, Limits, Topology] | None = None
+_last_loaded: tuple[str, bytes, Limits, tuple[str, ...], Topology] | None = None
 
 
 def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS) -> Topology:
@@ -192,11 +259,8 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
                     "checkpoint_every", "restart", "max_restarts"}, "[run]", "run.")
     settings = _settings(c, run)
-    order = settings.order if settings else 1
+    order = settings.order if settings else None
     defaults = c.table(data, "defaults", "file", required=False)
-    c.unknown(defaults, set(GAIN_FIELDS), "[defaults]", "defaults.")
-    gains_default = {k: c.number(defaults, k, "[defaults]", positive=True, prefix="defaults.")
-                     for k in GAIN_FIELDS if k in defaults}
 
     raw_agents = data.get("agents")
     if not isinstance(raw_agents, list) or not raw_agents:
@@ -213,10 +277,17 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
         raise TopologyError(c.problems)
     agents: list[AgentSpec] = []
     seen: set[str] = set()
+    gains: set[str] = set()             # the gains the agents' laws take from [defaults]
     for k, raw in enumerate(raw_agents):
-        agent = _agent(c, raw, k, order, gains_default, seen)
+        agent = _agent(c, raw, k, order, defaults, seen, gains)
         if agent is not None:
             agents.append(agent)
+    if not c.problems:
+        c.unknown(defaults, gains, "[defaults]", "defaults.")
+    outputs = {a.plant.outputs for a in agents}
+    if len(outputs) > 1:
+        c.fail("agents", "plant", "every agent's plant must have the same output (they "
+                                  f"exchange it), got {' and '.join(map(str, sorted(outputs)))}")
 
     ids = tuple(a.id for a in agents)
     edges = _edges(c, data.get("edges"), seen)
@@ -234,7 +305,9 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     hosts = _hosts(c, data.get("hosts"), ids)
     if c.problems:
         raise TopologyError(c.problems)
-    topo = Topology(path, name, settings, tuple(agents), graph, hosts)
+    orders = {a.plant.order for a in agents}
+    settings = replace(settings, order=max(orders))
+    topo = Topology(path, name, settings, tuple(agents), graph, hosts, to_toml(data))
     _check_initial_values(c, topo)
     _check_predicted_point(c, topo)
     if c.problems:
@@ -245,10 +318,20 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
 def _check_predicted_point(c: _Checker, topo: Topology) -> None:
     """The consensus point the summary compares with must be a number: initial values near
     the largest float (1e308) make omega^T xbar overflow."""
-    with np.errstate(all="ignore"):
-        point = topo.predicted_consensus()
-    if not math.isfinite(point):
-        c.fail("agents", "controller.xbar", f"the predicted consensus point is {point!r} "
+    try:
+        with np.errstate(all="ignore"):
+            point = topo.predicted_outputs()
+    except (ArithmeticError, ValueError) as exc:
+        c.fail("agents", "controller", f"the predicted consensus point cannot be computed "
+                                       f"({exc})")
+        return
+    except Exception as exc:  # a plug-in's predicted(): name it
+        c.fail("agents", "controller", f"law {topo.agents[0].law_name.name!r}: predicted() "
+                                       f"raised {type(exc).__name__}: {exc}")
+        return
+    if point is not None and not all(math.isfinite(p) for p in point):
+        shown = point[0] if len(point) == 1 or math.isfinite(point[1]) else point
+        c.fail("agents", "controller.xbar", f"the predicted consensus point is {shown!r} "
                                             "(initial values too large)")
 
 
@@ -306,32 +389,93 @@ def _hosts(c: _Checker, raw: Any, ids: tuple[str, ...]) -> tuple[HostSpec, ...]:
 
 
 def _check_initial_values(c: _Checker, topo: Topology) -> None:
-    """Evaluate every regressor and law at the initial state: a non-finite value there
-    (`1e999`, `x/0`, `log(-1)`, `9**9**9**9`) is refused before anything runs."""
-    x0 = {a.id: a.x0 for a in topo.agents}
-    v0 = {a.id: a.v0 for a in topo.agents}
+    """Evaluate every agent's plant and law at the initial state, with its in-neighbours'
+    initial outputs: a non-finite value there (`1e999`, `x/0`, `log(-1)`, `9**9**9**9`),
+    a plug-in that raises, or one whose results have the wrong lengths is refused before
+    anything runs, naming the plug-in."""
+    outputs0 = {a.id: a.output0 for a in topo.agents}
     for k, a in enumerate(topo.agents):
         where = f"agents[{k}] (id {a.id!r})"
-        measured = [a.x0, a.v0][:topo.settings.order]
-        for p, value in enumerate(a.plant.phi(measured)):
-            if not math.isfinite(value):
-                c.fail(where, f"plant.phi[{p}]", f"is {value!r} at the initial state "
-                                                 f"({a.phi_text[p]!r})")
-                break
-        else:
-            nbrs = topo.graph.in_neighbours(a.id)
+        plant = _plugin_label("plant", a.plant_name)
+        law = _plugin_label("law", a.law_name)
+        if len(outputs0[a.id]) != len(a.plant.outputs):
+            c.fail(where, "plant", f"{plant}: output() gave {len(outputs0[a.id])} values, "
+                                   f"it declares {len(a.plant.outputs)}")
+            continue
+        if not all(math.isfinite(v) for v in outputs0[a.id]):
+            c.fail(where, "x0", f"{plant}: the output is not finite at the initial state")
+            continue
+        nbrs = topo.graph.in_neighbours(a.id)
+        try:
             integ = build_integrator(a, [w for _, w in nbrs], topo.settings.dt, traced=False)
-            d, signals = integ.dynamics.derivative(integ.y, [x0[j] for j, _ in nbrs],
-                                                   [v0[j] for j, _ in nbrs])
-            if not all(math.isfinite(v) for v in [*d, *signals]):
+            state = integ.y
+            plant_state, law_state = state[:a.plant.state_size], state[a.plant.state_size:]
+            own = a.plant.output(plant_state)
+            values = [outputs0[j] for j, _ in nbrs]
+            d_law, u, signals = a.law.derivative(0.0, law_state, own, values,
+                                                 [w for _, w in nbrs], MATH)
+        except (OverflowError, ZeroDivisionError, ValueError):
+            c.fail(where, "controller", "the control law is not finite at the initial "
+                                        "state (gains or initial values too large)")
+            continue
+        except Exception as exc:   # a plug-in may raise anything: name it
+            c.fail(where, "controller", f"{law}: derivative() raised {type(exc).__name__}: "
+                                        f"{exc}")
+            continue
+        sizes = [("derivative() state", d_law, a.law.state_size),
+                 ("u", u, a.plant.inputs),
+                 ("signals", signals, sum(s.size for s in a.law.signals))]
+        wrong = [f"{what} has {len(got)} values, expected {n}" for what, got, n in sizes
+                 if len(got) != n]
+        if wrong:
+            c.fail(where, "controller", f"{law}: {'; '.join(wrong)}")
+            continue
+        try:
+            d_plant = a.plant.derivative(0.0, plant_state, u, MATH)
+        except (OverflowError, ZeroDivisionError, ValueError):
+            d_plant = [math.nan]
+        except Exception as exc:
+            c.fail(where, "plant", f"{plant}: derivative() raised {type(exc).__name__}: {exc}")
+            continue
+        if len(d_plant) != a.plant.state_size:
+            c.fail(where, "plant", f"{plant}: derivative() has {len(d_plant)} values, "
+                                   f"expected {a.plant.state_size}")
+            continue
+        if not all(isinstance(v, int | float) and math.isfinite(v)
+                   for v in [*d_law, *u, *signals, *d_plant]):
+            phi = a.plant.values.get("phi")
+            bad_phi = _bad_regressor(a)
+            if bad_phi is not None:
+                p, value = bad_phi
+                c.fail(where, f"plant.phi[{p}]", f"is {value!r} at the initial state "
+                                                 f"({phi[p]!r})")
+            else:
                 c.fail(where, "controller", "the control law is not finite at the initial "
-                                            "state (gains or initial values too large)")
+                                            f"state (gains or initial values too large; {law})")
+
+
+def _bad_regressor(a: AgentSpec) -> tuple[int, float] | None:
+    """The first component of the plant's regressor phi that is not finite at the initial
+    state, if the plant has one."""
+    phi = a.plant.values.get("phi:compiled")
+    if phi is None:
+        return None
+    for p, value in enumerate(phi(list(a.state0))):
+        if not math.isfinite(value):
+            return p, value
+    return None
+
+
+def _plugin_label(kind: str, name) -> str:
+    """"law 'psillakis' (agentd 0.2.0)": how a message names a plug-in."""
+    where = f" ({name.distribution} {name.version})" if name.distribution else ""
+    return f"{kind} {name.name!r}{where}"
 
 
 def _settings(c: _Checker, run: dict) -> RunSettings | None:
     before = len(c.problems)
     order = run.get("order")
-    if order not in (1, 2) or isinstance(order, bool):
+    if order is not None and (order not in (1, 2) or isinstance(order, bool)):
         c.fail("[run]", "run.order", f"must be 1 or 2, got {order!r}")
     dt = c.number(run, "dt", "[run]", positive=True, prefix="run.")
     t_end = c.number(run, "t_end", "[run]", positive=True, prefix="run.")
@@ -354,7 +498,7 @@ def _settings(c: _Checker, run: dict) -> RunSettings | None:
         c.fail("[run]", "run.max_restarts", f"must be an integer in 0..1000, got {most!r}")
     if len(c.problems) > before:
         return None
-    settings = RunSettings(order, dt, t_end, tol, coupling, batch, every, restart, most)
+    settings = RunSettings(order or 1, dt, t_end, tol, coupling, batch, every, restart, most)
     return _check_grid(c, settings, "[run]")
 
 
@@ -414,11 +558,18 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
     settings = _check_grid(c, replace(topo.settings, **changes), "command line")
     if settings is None:
         raise TopologyError(c.problems)
-    return replace(topo, settings=settings)
+    data = tomllib.loads(topo.effective) if topo.effective else {}
+    data.setdefault("run", {}).update(changes)
+    return replace(topo, settings=settings, effective=to_toml(data))
 
 
-def _agent(c: _Checker, raw: Any, k: int, order: int, gains_default: dict,
-           seen: set[str]) -> AgentSpec | None:
+def _agent(c: _Checker, raw: Any, k: int, order: int | None, defaults: dict, seen: set[str],
+           gains: set[str]) -> AgentSpec | None:
+    """One [[agents]] table: id, x0 (and v0 for order 2; `dim` numbers each for a vector
+    plant), `plant = { model = ..., parameters }` and `controller = { law = ...,
+    parameters }`, each validated against the named plug-in's declared parameters. A table
+    without `model` is the paper's plant (`nonlinear`), without `law` the paper's law
+    (`psillakis`). `gains` collects the law parameters [defaults] may give."""
     where = f"agents[{k}]"
     if not isinstance(raw, dict):
         c.fail(where, "agents", f"must be a table, got {type(raw).__name__}")
@@ -436,72 +587,121 @@ def _agent(c: _Checker, raw: Any, k: int, order: int, gains_default: dict,
             c.fail(where, "id", "duplicate agent id")
         seen.add(agent_id)
     c.unknown(raw, {"id", "x0", "v0", "plant", "controller"}, where)
-    x0 = c.number(raw, "x0", where)
-    v0 = c.number(raw, "v0", where, default=0.0)
-    if order == 1 and "v0" in raw:
-        c.fail(where, "v0", "only second-order agents (run.order = 2) have a velocity")
+    x0 = c.numbers(raw, "x0", where)
+    v0 = c.numbers(raw, "v0", where, default=[]) if "v0" in raw else None
 
-    plant = c.table(raw, "plant", where)
-    c.unknown(plant, {"b", "theta", "phi"}, where, "plant.")
-    b = c.number(plant, "b", where, nonzero=True, prefix="plant.")
-    theta = c.numbers(plant, "theta", where, prefix="plant.")
-    phi_text, phi = _regressor(c, plant, where, order)
-    if theta is not None and phi_text is not None and len(theta) != len(phi_text):
-        c.fail(where, "plant.theta", f"has {len(theta)} entries but plant.phi has "
-                                     f"{len(phi_text)} (theta_i and phi_i must both be in R^l_i)")
-
-    ctrl = c.table(raw, "controller", where, required=False)
-    c.unknown(ctrl, {"xbar", "theta_hat0", "zeta0", *GAIN_FIELDS}, where, "controller.")
-    xbar = c.number(ctrl, "xbar", where, default=x0 if x0 is not None else 0.0,
-                    prefix="controller.")
-    gains = {}
-    for name, attr in GAIN_FIELDS.items():
-        if name in ctrl:
-            gains[attr] = c.number(ctrl, name, where, positive=True, prefix="controller.")
-        elif name in gains_default:
-            gains[attr] = gains_default[name]
-        elif name == "lambda" and order == 1:
-            gains[attr] = 0.0
-        else:
-            c.fail(where, f"controller.{name}", "missing (and no [defaults] value)")
-    n_params = len(phi_text) if phi_text else 0
-    theta_hat0 = c.numbers(ctrl, "theta_hat0", where, prefix="controller.",
-                           default=[0.0] * n_params)
-    if theta_hat0 is not None and phi_text is not None and len(theta_hat0) != n_params:
-        c.fail(where, "controller.theta_hat0", f"has {len(theta_hat0)} entries, "
-                                               f"phi has {n_params}")
-    zeta0 = c.number(ctrl, "zeta0", where, default=0.0, prefix="controller.")
-    if len(c.problems) > before or agent_id is None:
+    plant_table = c.table(raw, "plant", where)
+    ctrl_table = c.table(raw, "controller", where, required=False)
+    plant = _plugin_instance(c, "plant", plant_table, where, order, defaults, None, gains)
+    if plant is None or x0 is None or (v0 is None and "v0" in raw):
         return None
-    g = Gains(**gains)
-    return AgentSpec(
-        id=agent_id, x0=x0, v0=v0 if order == 2 else 0.0,
-        plant=PlantParams(order, b, tuple(theta), phi),
-        controller=ControllerSpec(order, xbar, g, phi, n_params, tuple(theta_hat0), zeta0),
-        phi_text=tuple(phi_text))
+    _plant_cls, plant_name, plant = plant
+    if plant.order == 1 and v0 is not None:
+        c.fail(where, "v0", "only second-order agents (run.order = 2) have a velocity")
+        return None
+    v0 = v0 if v0 is not None else [0.0] * plant.dim
+    for key, values in (("x0", x0), ("v0", v0 if plant.order == 2 else None)):
+        if values is not None and len(values) != plant.dim:
+            c.fail(where, key, f"has {len(values)} entries, the plant's dim is {plant.dim}")
+            return None
+    try:
+        state0 = tuple(float(v) for v in plant.initial_state(x0, v0))
+        interface = plant.interface(state0)
+    except Exception as exc:  # a plug-in may raise anything: name it
+        c.fail(where, "plant", f"{_plugin_label('plant', plant_name)}: initial_state() or "
+                               f"output() raised {type(exc).__name__}: {exc}")
+        return None
+    if len(state0) != plant.state_size:
+        c.fail(where, "plant", f"{_plugin_label('plant', plant_name)}: initial_state() has "
+                               f"{len(state0)} values, it declares {plant.state_size}")
+        return None
+    law = _plugin_instance(c, "law", ctrl_table, where, plant.order, defaults, interface,
+                           gains)
+    if law is None or len(c.problems) > before or agent_id is None:
+        return None
+    _, law_name, law = law
+    return AgentSpec(id=agent_id, state0=state0, plant=plant, law=law,
+                     plant_name=plant_name, law_name=law_name)
 
 
-def _regressor(c: _Checker, plant: dict, where: str, order: int):
-    raw = plant.get("phi")
-    if raw is None:
-        c.fail(where, "plant.phi", "missing")
-        return None, None
-    texts = raw if isinstance(raw, list) else [raw]
-    if not texts or not all(isinstance(t, str) for t in texts):
-        c.fail(where, "plant.phi", "must be an expression string or a non-empty list of them")
-        return None, None
-    if len(texts) > c.limits.max_regressor_terms:
-        c.fail(where, "plant.phi", f"{len(texts)} terms, more than the limit of "
-                                   f"{c.limits.max_regressor_terms}")
-        return None, None
-    variables = ("x",) if order == 1 else ("x", "v")
-    for k, text in enumerate(texts):
-        try:
-            compile_expression(text, variables)   # checked one by one: the term named
-        except ExpressionError as exc:
-            c.fail(where, f"plant.phi[{k}]", f"{exc} in {text!r}")
-            return None, None
-    return texts, compile_vector(texts, variables)
+def _plugin_instance(c: _Checker, kind: str, table: dict, where: str, order: int | None,
+                     defaults: dict, interface, gains: set[str]):
+    """(class, ModelName, instance) of the plant (`interface` None) or law a table names,
+    with its parameters validated; None (problems recorded) if it cannot be built."""
+    from agentd.formats import plugins
+    field = "plant" if kind == "plant" else "controller"
+    name_key = "model" if kind == "plant" else "law"
+    name = table.get(name_key, DEFAULT_PLANT if kind == "plant" else DEFAULT_LAW)
+    if not isinstance(name, str):
+        c.fail(where, f"{field}.{name_key}", "must be a string")
+        return None
+    try:
+        cls, label = plugins.load(kind, name)
+    except plugins.PluginError as exc:
+        c.fail(where, f"{field}.{name_key}", str(exc))
+        return None
+    declared = {p.name: p for p in cls.params}
+    c.unknown(table, {name_key, *declared}, where, f"{field}.")
+    given = {key: v for key, v in table.items() if key != name_key}
+    if kind == "plant" and "order" in declared and "order" not in given:
+        if order is None:
+            c.fail(where, "plant.order", "missing (and no run.order)")
+            return None
+        given["order"] = order
+    if kind == "law":
+        gains.update(p.name for p in cls.params if p.gain)
+        for p in cls.params:            # known structure the plant declares public
+            if p.from_plant and p.name not in given and p.name in interface.public:
+                given[p.name] = interface.public[p.name]
+    plant_order = given.get("order", order) if kind == "plant" else interface.order
+    variables = ("x", "v") if plant_order == 2 else ("x",)
+
+    def check_expr(pname: str, texts: Any) -> tuple[Any, str | None]:
+        texts = texts if isinstance(texts, list) else [texts]
+        if len(texts) > c.limits.max_regressor_terms:
+            return None, (f"{len(texts)} terms, more than the limit of "
+                          f"{c.limits.max_regressor_terms}")
+        for p, text in enumerate(texts):
+            try:
+                compile_expression(text, variables)   # checked one by one: the term named
+            except ExpressionError as exc:
+                return None, f"[{p}] {exc} in {text!r}"
+        return compile_vector(texts, variables), None
+
+    values, problems = validate(cls.params, given, defaults, check_expr)
+    label_text = _plugin_label(kind, label)
+    shared = {p.name for p in cls.params if p.gain and p.name not in given and p.name in defaults}
+    for pname, why in problems:
+        if why.startswith("["):                  # an entry of a list: field[k]
+            index, _, why = why.partition("] ")
+            pname = f"{pname}{index}]"
+        suffix = "" if name in (DEFAULT_PLANT, DEFAULT_LAW) else f" ({label_text})"
+        problem = (("[defaults]", f"defaults.{pname}") if pname in shared
+                   else (where, f"{field}.{pname}"))
+        line = f"{c.path}: {problem[0]}: {problem[1]}: {why + suffix}"
+        if line not in c.problems:               # a bad [defaults] value: named once
+            c.fail(*problem, why + suffix)
+    if problems:
+        return None
+    try:
+        instance = cls(**values) if kind == "plant" else cls(interface, **values)
+        own = instance.problems()
+    except Exception as exc:  # a plug-in may raise anything: name it
+        c.fail(where, field, f"{label_text}: could not be built: {type(exc).__name__}: {exc}")
+        return None
+    for pname, why in own:
+        c.fail(where, f"{field}.{pname}" if pname != "law" else field, why)
+    if own:
+        return None
+    if kind == "plant":
+        for attr in ("states", "outputs", "inputs"):
+            if not hasattr(instance, attr):
+                c.fail(where, field, f"{label_text}: does not declare {attr}")
+                return None
+        if not 1 <= len(instance.outputs) <= 64:
+            c.fail(where, field, f"{label_text}: its output must have 1..64 components")
+            return None
+    return cls, label, instance
 
 
 def _edges(c: _Checker, raw: Any, ids: set[str]) -> list[Edge]:

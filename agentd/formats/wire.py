@@ -16,9 +16,11 @@ import msgpack
 
 from agentd.core.node import StageValue
 from agentd.core.rk4 import STAGES
-from agentd.core.samples import COLUMNS, TelemetryBatch
+from agentd.core.samples import TelemetryBatch
 
-VERSION = 2
+VERSION = 3
+MAX_COLUMNS = 1024            # columns of one telemetry batch (a sample's scalars)
+MAX_OUTPUT = 64               # components of a stage value (a plant's output)
 MAX_FAILURE = 500             # characters of a failed agent's reason in its last batch
 # Why a message was refused: a fixed set (the counters a sender can never extend).
 WIRE_REASONS = ("bad length", "not msgpack", "not a map", "bad version", "wrong sender",
@@ -135,45 +137,62 @@ def recorded_key(run: str, agent: str) -> str:
 
 
 # --- stage messages ---------------------------------------------------------------------
-# version u8, stage u8, step i64, x f64, v f64 (26 bytes, little-endian), then the sender's
-# id in UTF-8 (it must match the key the record arrived on).
-STAGE_RECORD = struct.Struct("<BBqdd")
-_pack_stage, _unpack_stage = STAGE_RECORD.pack, STAGE_RECORD.unpack_from
-_HEAD = STAGE_RECORD.size
+# version u8, stage u8, step i64, then the plant's output as m f64 (10 + 8 m bytes,
+# little-endian; m fixed by the topology), then the sender's id in UTF-8 (it must match the
+# key the record arrived on).
+_HEAD_RECORD = struct.Struct("<BBq")
+_HEAD = _HEAD_RECORD.size
 _new_tuple = tuple.__new__
+_records: dict[int, struct.Struct] = {}
 
 
-def encode_stage(agent: str, step: int, stage: int, x: float, v: float) -> bytes:
-    return _pack_stage(VERSION, stage, step, x, v) + agent.encode()
+def stage_record(size: int) -> struct.Struct:
+    """The fixed layout of a stage value with `size` output components."""
+    record = _records.get(size)
+    if record is None:
+        if not 1 <= size <= MAX_OUTPUT:
+            raise ValueError(f"a stage value has 1..{MAX_OUTPUT} output components")
+        record = _records[size] = struct.Struct("<BBq" + "d" * size)
+    return record
 
 
-def decode_stage(payload: bytes, expected_sender: str) -> StageValue:
-    """The stage value of a record from `expected_sender`; WireError if it is not one."""
+def encode_stage(agent: str, step: int, stage: int, *output: float) -> bytes:
+    return stage_record(len(output)).pack(VERSION, stage, step, *output) + agent.encode()
+
+
+def decode_stage(payload: bytes, expected_sender: str, size: int) -> StageValue:
+    """The stage value (`size` output components) of a record from `expected_sender`;
+    WireError if it is not one."""
+    record = stage_record(size)
     sender = expected_sender.encode()
-    if sender and len(payload) == _HEAD + len(sender) and payload.endswith(sender):  # hot path
-        ver, stage, step, x, v = _unpack_stage(payload)
-        if (ver == VERSION and step >= 0 and stage < STAGES and x - x == 0.0
-                and v - v == 0.0):
-            return _new_tuple(StageValue, (step, stage, x, v))   # StageValue(...), faster
-    return _checked_stage(payload, expected_sender)
+    if sender and len(payload) == record.size + len(sender) and payload.endswith(sender):
+        fields = record.unpack_from(payload)                       # the hot path
+        if fields[0] == VERSION and fields[2] >= 0 and fields[1] < STAGES:
+            for c in fields[3:]:
+                if c - c != 0.0:              # inf or nan (cheaper than math.isfinite)
+                    break
+            else:
+                return _new_tuple(StageValue, (fields[2], fields[1], *fields[3:]))
+    return _checked_stage(payload, expected_sender, size)
 
 
-def _checked_stage(payload: bytes, expected_sender: str) -> StageValue:
+def _checked_stage(payload: bytes, expected_sender: str, size: int) -> StageValue:
     """decode_stage with every check in turn: a record the hot path did not accept raises
     here with the first reason that applies."""
-    if len(payload) <= _HEAD:
+    record = stage_record(size)
+    if len(payload) <= record.size:
         raise WireError("bad length")
-    ver, stage, step, x, v = _unpack_stage(payload)
+    ver, stage, step = _HEAD_RECORD.unpack_from(payload)
     if ver != VERSION:
         raise WireError("bad version")
-    sender = expected_sender.encode()
-    if len(payload) != _HEAD + len(sender) or payload[_HEAD:] != sender:
+    if payload[record.size:] != expected_sender.encode():
         raise WireError("wrong sender")
     if step < 0 or stage >= STAGES:
         raise WireError("bad tag")
-    if x - x != 0.0 or v - v != 0.0:             # inf or nan (cheaper than math.isfinite)
+    output = record.unpack_from(payload)[3:]
+    if any(c - c != 0.0 for c in output):
         raise WireError("non-finite value")
-    return StageValue(step, stage, x, v)
+    return StageValue(step, stage, *output)
 
 
 # --- telemetry batches ------------------------------------------------------------------
@@ -218,29 +237,36 @@ def _f64_array(raw: bytes, count: int, name: str) -> array:
 
 def encode_telemetry(b: TelemetryBatch) -> bytes:
     msg = {"ver": VERSION, "id": b.agent, "first": b.first, "count": b.count,
-           "n_params": b.n_params, "final": b.final, "dropped": b.dropped,
-           "theta_hat": _f64_bytes(b.theta_hat)}
-    for name in COLUMNS:
-        msg[name] = _f64_bytes(b.columns[name])
+           "final": b.final, "dropped": b.dropped,
+           "columns": [[name, _f64_bytes(col)] for name, col in b.columns.items()]}
     if b.failure is not None:
         msg["failure"] = b.failure[:MAX_FAILURE]
     return msgpack.packb(msg, use_bin_type=True)
 
 
 def decode_telemetry(payload: bytes) -> TelemetryBatch:
+    """A telemetry batch; its columns are checked for shape here (names and lengths) and
+    against the sender's declared series by the observer (agentd.core.telemetry_check)."""
     msg = _unpack(payload)
     agent = _get(msg, "id", str)
     first, count = _get(msg, "first", int), _get(msg, "count", int)
-    n_params, dropped = _get(msg, "n_params", int), _get(msg, "dropped", int)
+    dropped = _get(msg, "dropped", int)
     final = msg.get("final")
     failure = msg.get("failure")
     if failure is not None and (not isinstance(failure, str) or len(failure) > MAX_FAILURE
                                 or final):
         raise WireError("bad telemetry", "failure")
-    if (not isinstance(final, bool) or first < 0 or count < (0 if failure else 1)
-            or n_params < 0):
+    if not isinstance(final, bool) or first < 0 or count < (0 if failure else 1):
         raise WireError("bad telemetry", "header")
-    columns = {name: _f64_array(msg.get(name), count, name) for name in COLUMNS}
-    theta = _f64_array(msg.get("theta_hat"), count * n_params, "theta_hat")
-    return TelemetryBatch(agent, first, count, n_params, final, dropped, columns, theta,
-                          failure)
+    raw = msg.get("columns")
+    if not isinstance(raw, list) or not 1 <= len(raw) <= MAX_COLUMNS:
+        raise WireError("bad telemetry", "columns")
+    columns: dict[str, array] = {}
+    for item in raw:
+        if (not isinstance(item, list) or len(item) != 2 or not isinstance(item[0], str)
+                or len(item[0]) > 100 or item[0] in columns):
+            raise WireError("bad telemetry", "column name")
+        columns[item[0]] = _f64_array(item[1], count, "column")
+    if next(iter(columns)) != "t":
+        raise WireError("bad telemetry", "columns")
+    return TelemetryBatch(agent, first, count, final, dropped, columns, failure)

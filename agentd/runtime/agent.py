@@ -252,6 +252,7 @@ class Agent:
     def _drive(self) -> None:
         node, me, rings = self.node, self.id, self._rings
         put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
+        size = len(self.topo.outputs)
         if self.opts.publish_pause > 0:
             put = _Holder(put, self.opts.publish_pause)
         nudge_fetched = self._nudge_fetched
@@ -277,7 +278,7 @@ class Agent:
                     pacer.wait_for(node.step, stopping)
             value = outgoing()
             if value is not None:
-                put(encode(me, value.step, value.stage, value.x, value.v))
+                put(encode(me, *value))
             j = missing()
             while j is not None:
                 if j in self._catching_up:
@@ -302,7 +303,7 @@ class Agent:
                         self._fetch(j, node.tag, NUDGE_FETCH, nudge=True)
                 elif discard is None or not discard(payload):
                     try:
-                        value = decode(payload, j)
+                        value = decode(payload, j, size)
                     except wire.WireError as exc:
                         node.refuse(exc.reason)
                     else:
@@ -343,7 +344,8 @@ class Agent:
             if reply.ok is None:
                 continue
             try:
-                value = wire.decode_stage(reply.ok.payload.to_bytes(), j)
+                value = wire.decode_stage(reply.ok.payload.to_bytes(), j,
+                                          len(self.topo.outputs))
             except wire.WireError as exc:
                 self.node.refuse(exc.reason)
                 continue

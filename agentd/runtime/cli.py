@@ -41,8 +41,9 @@ OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
 TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
 LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "pace", "stall_timeout", "test_drop_fraction",
-                      "test_publish_pause", "test_observer_isolate", "run_dir")
+PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "set", "pace", "stall_timeout",
+                      "test_drop_fraction", "test_publish_pause", "test_observer_isolate",
+                      "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 DEFAULT_STALL_S = 30.0
@@ -105,6 +106,10 @@ def _parser() -> argparse.ArgumentParser:
                        "(default 3)")
         g.add_argument("--checkpoint-every", help="steps between an agent's checkpoints "
                        f"(default {RunSettings.checkpoint_every})")
+        g.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
+                       help="set any field of the file, validated as the file is: "
+                            "defaults.gamma=0.2, agents.3.x0=1.5, "
+                            "agents.2.controller.nussbaum=k2sin (repeatable)")
         g.add_argument("--max-steps", type=count, default=None,
                        help=f"refuse runs longer than this (default {DEFAULT_LIMITS.max_steps})")
         g.add_argument("--max-agents", type=count, default=None,
@@ -286,7 +291,7 @@ def _limits(args: argparse.Namespace) -> Limits:
 
 def _topology(args: argparse.Namespace) -> Topology:
     limits = _limits(args)
-    topo = load(args.topology, limits)
+    topo = load(args.topology, limits, args.set)
     changes: dict[str, object] = {}
     for key in OVERRIDES:
         raw = getattr(args, key)
@@ -323,6 +328,9 @@ def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
         raw = getattr(args, key, None)
         if raw is True:                               # a flag
             out.append(f"--{key.replace('_', '-')}")
+        elif isinstance(raw, list):                   # repeatable (--set)
+            for item in raw:
+                out += [f"--{key.replace('_', '-')}", str(item)]
         elif raw is not None and raw is not False:
             out += [f"--{key.replace('_', '-')}", str(raw)]
     return tuple(out)
@@ -437,6 +445,12 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _outputs(args, **{"--record": args.record, "--json": args.json})
     if args.solver == "vectorised" and args.record:
         raise InputError("--record: only the reference solver records every sample")
+    if args.solver == "vectorised":
+        from agentd.core import vectorised
+        try:
+            vectorised.check(topo)
+        except vectorised.Unsupported as exc:
+            raise InputError(f"{topo.path}: --solver: {exc}") from None
     try:
         if args.solver == "vectorised":
             from agentd.core import vectorised
@@ -448,8 +462,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         _write_json(args.json, results.document("simulate", topo, "failed",
                                                 reasons=[f"agent {exc.agent}: {exc}"]))
         return EXIT_RUN_FAILED
-    finals = {i: (y[0], y[1] if topo.settings.order == 2 else 0.0)
-              for i, y in traj.final_state.items()}
+    finals = {i: topo.agent(i).output_of(y) for i, y in traj.final_state.items()}
     summary = summarize(topo, finals)
     print(format_table(summary))
     if args.record:
@@ -460,7 +473,8 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     _write_json(args.json, results.document(
         "simulate", topo, "reached" if summary["reached"] else "not-reached",
         summary=summary, error_estimate=estimate,
-        final_state={i: results.final(*finals[i], y) for i, y in traj.final_state.items()}))
+        final_state={i: results.final(topo.outputs, finals[i], y)
+                     for i, y in traj.final_state.items()}))
     return 0 if summary["reached"] else 1
 
 
@@ -510,8 +524,17 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"omega: {len(weights)} entries in [{float(min(weights))!r}, "
               f"{float(max(weights))!r}]")
     from agentd.core.summary import predicted_formula
-    print(f"{predicted_formula(topo)} (predicted consensus point) = "
-          f"{topo.predicted_consensus():.15f}")
+    laws = sorted({f"{a.law_name.name} on {a.plant_name.name}" for a in topo.agents})
+    print(f"laws: {', '.join(laws)}; outputs ({', '.join(topo.outputs)})")
+    point = topo.predicted_outputs()
+    if point is None:
+        print("predicted consensus point: none (the law gives none; reached = agreement)")
+    elif len(point) == 1 or topo.outputs == ("x", "v"):
+        print(f"{predicted_formula(topo)} (predicted consensus point) = "
+              f"{topo.predicted_consensus():.15f}")
+    else:
+        print(f"predicted consensus point ({', '.join(topo.outputs)}) at t_end = "
+              f"[{', '.join(f'{p:.15g}' for p in point)}]")
     _write_json(args.json, results.document("check", topo, "ok"))
     return 0
 
@@ -571,9 +594,9 @@ def cmd_plot(args: argparse.Namespace) -> int:
         _recording(path)
     inputs = {f"RRD {k + 1}": p for k, p in enumerate(args.recordings)}
     paths.output_directory(args.out_dir, "-o", inputs)
-    for name in figures.file_names(args.format):
-        paths.not_an_input(Path(args.out_dir) / name, "-o", inputs)
     runs = [(path, _read_recording(path)) for path in args.recordings]
+    for name in figures.file_names(runs, args.format):
+        paths.not_an_input(Path(args.out_dir) / name, "-o", inputs)
     try:
         written = figures.plot_recordings(runs, args.out_dir, args.format)
     except figures.PlotUnavailable as exc:
@@ -626,7 +649,7 @@ def preload(argv: list[str]) -> None:
             return
     if args.command in ("agent", "observer"):
         with contextlib.suppress(Exception):
-            load(args.topology, _limits(args))
+            load(args.topology, _limits(args), args.set)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -522,15 +522,13 @@ class Launcher:
             self._write_json({"status": "failed", "reasons": reasons, **base})
             return EXIT_CHILD_FAILED
         observer = results.get("observer")
-        order2 = self.topo.settings.order == 2
-        finals: dict[str, tuple[float, float]] = {}
+        finals: dict[str, tuple[float, ...]] = {}
         for a in self.topo.agents:
             if a.id in results:
-                state = results[a.id]["state"]
-                finals[a.id] = (state[0], state[1] if order2 else 0.0)
+                finals[a.id] = a.output_of(results[a.id]["state"])
             elif observer and observer["agents"][a.id]["final"]:
                 final = observer["agents"][a.id]["final"]   # a remote agent, as recorded
-                finals[a.id] = (final["x"], final["v"])
+                finals[a.id] = a.output_of(final["plant_state"])
         split = self.opts.agents is not None       # a host column only for split runs
         extra = {i: {**({"host": "here"} if split else {}), "dropped": results[i]["dropped"],
                      "cpu_s": f"{results[i]['cpu_s']:.2f}",
@@ -557,8 +555,9 @@ class Launcher:
             for reason in suspect:
                 self._say(f"launcher: {reason}")
         estimate = self.opts.error_estimate() if self.opts.error_estimate else None
-        final_state = {i: results_doc.final(*finals[i], results[i]["state"] if i in results
-                                            else None) for i in finals}
+        final_state = {i: results_doc.final(self.topo.outputs, finals[i],
+                                            results[i]["state"] if i in results else None)
+                       for i in finals}
         self._write_json({"status": status, **base, "summary": summary,
                           "final_state": final_state, "error_estimate": estimate,
                           "reasons": suspect, "warnings": self._disk_reasons(),

@@ -30,7 +30,7 @@ from dataclasses import dataclass, field
 import zenoh
 
 from agentd.core import telemetry_check
-from agentd.core.samples import TelemetryBatch, batch_count
+from agentd.core.samples import TelemetryBatch, batch_count, column_keys
 from agentd.core.spec import Topology
 from agentd.formats import wire
 from agentd.runtime.lifecycle import emit, run_process, say
@@ -88,7 +88,7 @@ class Observer:
         self.refused = dict.fromkeys(telemetry_check.REFUSALS, 0)
         self._failures: set[tuple[str, str]] = set()   # (agent, reason) marked so far
         self._marks: list[TelemetryBatch] = []         # failures still to be marked
-        self._n_params = {a.id: a.controller.n_params for a in topo.agents}
+        self._keys = {a.id: column_keys(a.series) for a in topo.agents}
         self.scalars = 0
         self.tokens: list = []
         self.asked = 0
@@ -111,7 +111,7 @@ class Observer:
             return self._refuse("malformed")
         s = self.topo.settings
         sender = wire.telemetry_sender(self.opts.run_id, key)
-        why = telemetry_check.inconsistency(batch, sender, self._n_params.get(sender),
+        why = telemetry_check.inconsistency(batch, sender, self._keys.get(sender),
                                             s.n_steps, s.telemetry_batch, s.dt)
         if why is not None:
             return self._refuse(why)
@@ -119,23 +119,23 @@ class Observer:
         k = batch.first // s.telemetry_batch
         if batch.failure is not None:
             return self._failed(rec, k, batch)
-        digest = telemetry_check.batch_digest(batch, s.order)
+        digest = telemetry_check.batch_digest(batch)
         if k in rec.batches:
             if rec.digests.get(k, digest) != digest:
                 self._conflict(rec, k, batch)
             return None
         if k in rec.partials:             # a failed agent's samples of it are recorded
             count, partial = rec.partials[k]
-            if telemetry_check.batch_digest(telemetry_check.prefix(batch, count),
-                                            s.order) != partial:
+            if telemetry_check.batch_digest(telemetry_check.prefix(batch, count)) != partial:
                 self._conflict(rec, k, batch)
         rec.batches.add(k)
         rec.digests[k] = digest
         rec.dropped = max(rec.dropped, batch.dropped)
         if batch.final:
-            c = batch.columns
-            rec.final_state = {"x": c["x"][-1], "v": c["v"][-1], "zeta": c["zeta"][-1],
-                               "theta_hat": list(batch.theta_hat[-batch.n_params:])}
+            plant = self.topo.agent(batch.agent).plant
+            keys = list(batch.columns)[1:1 + plant.state_size]      # after "t"
+            rec.final_state = {"plant_state": [batch.columns[k][-1] for k in keys],
+                               **{k: col[-1] for k, col in batch.columns.items() if k != "t"}}
         return batch
 
     def _failed(self, rec: AgentRecord, k: int, batch: TelemetryBatch
@@ -143,8 +143,7 @@ class Observer:
         """A failed agent's last batch: its samples up to the failure (once: a restarted
         agent that fails again sends the same ones), and the failure, marked once per
         reason. Not a complete batch: never counted as recorded."""
-        order = self.topo.settings.order
-        digest = telemetry_check.batch_digest(batch, order)
+        digest = telemetry_check.batch_digest(batch)
         if k in rec.batches:             # recorded whole: a later partial copy adds nothing
             return None
         if k in rec.partials:            # recorded in part: the same samples, or a conflict

@@ -1,0 +1,1 @@
+"""agentd's own laws (registered as entry points in the group `agentd.laws`)."""

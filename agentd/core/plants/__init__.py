@@ -1,0 +1,1 @@
+"""agentd's own plants (registered as entry points in the group `agentd.plants`)."""
