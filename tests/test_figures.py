@@ -136,6 +136,9 @@ def test_plotted_data_are_the_recorded_data(recorded):
         assert np.array_equal(np.nan_to_num(shown), want)
     assert error.get_yscale() == "log"
     assert positions.get_xlabel() == "time $t$ [s]"
+    gains = panels[figures.KNOWN["N_zeta"][1]]     # N(zeta_i) beside the hidden sign(b_i)
+    assert [line.get_label() for line in gains.lines] == [
+        f"agent {a.id} (sign b = {1 if a.plant.b > 0 else -1})" for a in topo.agents]
     dashed = [line for line in positions.lines if line.get_label() == "predicted"]
     assert len(dashed) == 1 and dashed[0].get_linestyle() == "--"
     assert set(dashed[0].get_ydata()) == {topo.predicted_consensus()}

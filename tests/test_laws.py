@@ -156,15 +156,15 @@ def plugin_env(site: Path) -> dict:
     return {"PYTHONPATH": os.pathsep.join([str(site), os.environ.get("PYTHONPATH", "")])}
 
 
-def plugin_topology(tmp_path: Path, law: str = "saturated") -> Path:
+def plugin_topology(tmp_path: Path, law: str = "saturated", plant: str = "cubic") -> Path:
     data = shipped(LINEAR)
     data["name"] = "cubic-saturated"
     data["run"].update(t_end=20.0, tolerance=1e-6)
     data["defaults"] = {"c": 2.0}
     for k, agent in enumerate(data["agents"]):
-        agent["plant"] = {"model": "cubic", "b": [1.0, 0.5, 2.0, 1.5][k]}
+        agent["plant"] = {"model": plant, "b": [1.0, 0.5, 2.0, 1.5][k]}
         agent["controller"] = {"law": law}
-    path = tmp_path / f"{law}.toml"
+    path = tmp_path / f"{law}-{plant}.toml"
     path.write_text(to_toml(data))
     return path
 
@@ -205,6 +205,27 @@ def test_a_bad_plugin_is_named_with_why_never_a_hang(plugin_site, tmp_path, law,
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert f"'{law}'" in done.stderr and "agentd-example-plugin 1.2.3" in done.stderr
     assert reason in done.stderr, done.stderr
+
+
+def test_a_plant_whose_output_has_the_wrong_length_is_named(plugin_site, tmp_path):
+    done = agentd("check", plugin_topology(tmp_path, plant="bad-output"),
+                  env=plugin_env(plugin_site))
+    assert done.returncode == 2 and "Traceback" not in done.stderr
+    assert ("plant: plant 'bad-output' (agentd-example-plugin 1.2.3): output() gave 2 values, "
+            "it declares 1") in done.stderr, done.stderr
+
+
+@pytest.mark.process
+def test_a_plugin_that_raises_mid_run_stops_the_run_naming_it(plugin_site, tmp_path):
+    path = plugin_topology(tmp_path, "bad-late")
+    done = agentd("simulate", path, env=plugin_env(plugin_site))
+    assert done.returncode == 4 and "Traceback" not in done.stderr, done.stderr
+    # raised at step 49, stage 3 (t = 0.49 s + dt)
+    assert "the law or plant raised KeyError: 'broken after a while' at step 49" in done.stderr
+    done, data = launch(path, tmp_path, env=plugin_env(plugin_site))
+    assert done.returncode == 3 and "Traceback" not in done.stderr, done.stderr
+    assert data["status"] == "failed"
+    assert any("the law or plant raised KeyError" in r for r in data["reasons"]), data
 
 
 def test_an_installed_plugin_is_not_imported_unless_named(plugin_site, tmp_path):

@@ -56,7 +56,7 @@ def per_point(part: str, evict_mb: int, points: int) -> float:
                for j in nbrs}                           # case 1: the output is (x,)
     values = [StageValue(*divmod(t, STAGES), 0.1) for t in range(points + 1)]
     outgoing, deliver, missing, advance = node.outgoing, node.deliver, node.missing, node.advance
-    encode, decode = wire.encode_stage, wire.decode_stage
+    encode, decode = wire.stage_encoder(1), wire.decode_stage
     integ = node.integrator
     received = [StageValue(0, 0, 0.1)] * len(nbrs)
     evict = _evictor(evict_mb)

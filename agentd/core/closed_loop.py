@@ -26,10 +26,20 @@ LAW_ERRORS = (OverflowError, ZeroDivisionError, ValueError)
 class NonFiniteState(ArithmeticError):
     """The agent's state (or stage output) became inf or nan at `step`."""
 
-    def __init__(self, step: int, t: float) -> None:
-        super().__init__(f"state became non-finite at step {step} (t = {t:.6g} s)")
-        self.step, self.t = step, t
+    def __init__(self, step: int, t: float, what: str = "state became non-finite") -> None:
+        super().__init__(f"{what} at step {step} (t = {t:.6g} s)")
+        self.step, self.t, self.what = step, t, what
         self.agent: str | None = None     # set by the node that raised it
+
+
+class LawFailed(NonFiniteState):
+    """A law or plant (a plug-in) raised something other than a float domain error: the
+    run stops as for a non-finite state, naming the exception."""
+
+    def __init__(self, step: int, t: float, exc: BaseException) -> None:
+        text = str(exc).splitlines()[0][:200] if str(exc) else ""
+        super().__init__(step, t, f"the law or plant raised {type(exc).__name__}"
+                                  + (f": {text}" if text else ""))
 
 
 class AgentDynamics:
@@ -90,7 +100,9 @@ class AgentIntegrator:
          self._stage_inputs) = self._stage_functions(traced)
         self._finite = finite_check(len(self.y)) if traced else _all_finite
         self._output, self._split = dynamics.plant.output, dynamics.split
+        self._whole_state = type(dynamics.plant).output is Plant.output   # output = state
         self._offsets = tuple(c * dt for c in STAGE_OFFSETS)
+        self._times = self._stage_times()         # t of each stage of the current step
 
     def _stage_functions(self, traced: bool) -> tuple[Callable, Callable, Callable,
                                                       tuple[Callable, ...]]:
@@ -133,12 +145,21 @@ class AgentIntegrator:
             return plain
         return derivative, derivative_k, combine, tuple(inputs)
 
+    def _stage_times(self) -> tuple[float, ...]:
+        """t_n + c_s dt of the four stages of the current step n (the time a law and a
+        plant are evaluated at)."""
+        t = self.step * self.dt
+        return tuple(t + h for h in self._offsets)
+
     def stage_output(self) -> tuple[float, ...]:
         """The plant's output at the current stage input."""
         try:
-            out = tuple(self._output(self._input[:self._split]))
+            out = (tuple(self._input[:self._split]) if self._whole_state
+                   else tuple(self._output(self._input[:self._split])))
         except LAW_ERRORS:
             raise NonFiniteState(self.step, self.step * self.dt) from None
+        except Exception as exc:   # a plug-in's output() may raise anything
+            raise LawFailed(self.step, self.step * self.dt, exc) from None
         for c in out:
             if c - c != 0.0:                  # inf or nan (cheaper than math.isfinite)
                 raise NonFiniteState(self.step, self.step * self.dt)
@@ -153,7 +174,7 @@ class AgentIntegrator:
         the last sample at t_end); the state does not change.
         """
         stage = self.stage
-        t = self.step * self.dt + self._offsets[stage]
+        t = self._times[stage]
         try:
             if stage and integrate:
                 k, signals = self._derivative_k(t, self._input, values), None
@@ -165,6 +186,8 @@ class AgentIntegrator:
             # math raises where float arithmetic gives inf or nan (exp(1e3), a domain
             # error): the same outcome, a state that is not a number any more.
             raise NonFiniteState(self.step, self.step * self.dt) from None
+        except Exception as exc:   # a plug-in may raise anything: the run stops, named
+            raise LawFailed(self.step, self.step * self.dt, exc) from None
         ks = self._k
         ks.append(k)
         stage += 1
@@ -174,6 +197,7 @@ class AgentIntegrator:
                 raise NonFiniteState(self.step + 1, (self.step + 1) * self.dt)
             self._k, self.stage = [], 0
             self.step += 1
+            self._times = self._stage_times()
             self._input = self._stage_inputs[0](y, None)
         else:
             self.stage = stage

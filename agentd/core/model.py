@@ -116,6 +116,12 @@ class Plant:
         """(field, reason) for each inconsistency among the parameters."""
         return []
 
+    def notes(self) -> dict[str, float]:
+        """Values of the simulated plant worth showing beside the recorded signals (the
+        paper's sign(b_i)): written into the recording for its figures, never given to
+        a law."""
+        return {}
+
     def interface(self, state0: Sequence[float]) -> Interface:
         """What a law may know of this plant, started at `state0`."""
         public = {p.name: self.values[p.name] for p in self.params if p.public}

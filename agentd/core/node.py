@@ -14,6 +14,7 @@ neighbour that lost one may ask for, and its complete state round-trips bit for 
 from __future__ import annotations
 
 from collections.abc import Sequence
+from operator import itemgetter
 from typing import NamedTuple
 
 from agentd.core.closed_loop import NonFiniteState, build_integrator
@@ -39,13 +40,8 @@ class StageValue(tuple):
     def __new__(cls, step: int, stage: int, *output: float) -> StageValue:
         return tuple.__new__(cls, (step, stage, *output))
 
-    @property
-    def step(self) -> int:
-        return self[0]
-
-    @property
-    def stage(self) -> int:
-        return self[1]
+    step = property(itemgetter(0), doc="the step")      # C getters, as a namedtuple's
+    stage = property(itemgetter(1), doc="the RK4 stage, 0..3")
 
     @property
     def output(self) -> tuple[float, ...]:
@@ -125,7 +121,7 @@ class AgentNode:
             return self._drop("unknown sender")
         if len(value) != self._value_size:
             return self._drop("wrong output size")
-        tag = value.step * STAGES + value.stage
+        tag = value[0] * STAGES + value[1]
         if tag < self.tag:
             used = self._used[sender][tag % self.window_size]
             if used is not None and used[:2] == value[:2] and used != value:

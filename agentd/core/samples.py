@@ -13,6 +13,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agentd.core.model import Series
+from agentd.core.trace import Tape
 
 
 @dataclass
@@ -49,20 +50,26 @@ class SampleLog:
         self.split = split
         self.keys = column_keys(series)
         self.columns: dict[str, array] = {k: array("d") for k in self.keys}
-        # The columns' append methods in sample order (the arrays are emptied and refilled
-        # in place, never replaced, so these stay theirs).
-        appends = tuple(self.columns[k].append for k in self.keys)
-        self._t, self._state, self._signals = appends[0], appends[1:split + 1], appends[split + 1:]
+        # append() as straight-line code calling the columns' append methods in sample
+        # order (the arrays are emptied and refilled in place, never replaced, so these
+        # stay theirs).
+        tape = Tape()
+        names = [tape.bind(self.columns[k].append) for k in self.keys]
+        n_signals = len(self.keys) - 1 - split
+        tape.lines += [f"{names[0]}(t)",
+                       *(f"{names[1 + k]}(y[{k}])" for k in range(split)),
+                       *(f"{names[1 + split + k]}(signals[{k}])" for k in range(n_signals))]
+        self._append = tape.function("append", ["t", "y", "signals"], "None")
+        self._n_signals = n_signals
 
     def __len__(self) -> int:
         return len(self.columns["t"])
 
     def append(self, t: float, y: Sequence[float], signals: Sequence[float]) -> None:
-        self._t(t)
-        for add, value in zip(self._state, y, strict=False):     # y: plant state, then law
-            add(value)
-        for add, value in zip(self._signals, signals, strict=True):
-            add(value)
+        """One sample: t, the plant's state (the first entries of y), the law's signals."""
+        if len(signals) != self._n_signals:
+            raise ValueError(f"{len(signals)} signals, the law declares {self._n_signals}")
+        self._append(t, y, signals)
 
     def extend(self, batch: TelemetryBatch) -> None:
         for name in self.keys:

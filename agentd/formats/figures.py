@@ -50,6 +50,7 @@ KNOWN = {
     "z": ("pi_errors", "PI consensus errors $z_i(t)$", "$z_i$"),
     "s": ("filtered_errors", "filtered errors $s_i(t)$", "$s_i$"),
 }
+NOTED = ("N_zeta", "u")    # panels whose legends show the plant's notes (sign b_i)
 ERROR = ("consensus_error", r"consensus error $|x_i(t) - x^*(t)|$", r"$|x_i - x^*|$")
 PLANE = ("plane", "paths in the plane $(x_{i,0}, x_{i,1})$", "$x_{i,1}$")
 
@@ -105,11 +106,14 @@ def _panel(ax, name: str, title: str, ylabel: str, prefix: str, log: bool,
                             label=tag)
                     ax.plot(xy[0][-1:], xy[1][-1:], "o", color=agent_colour(k))
                 continue
+            note = ", ".join(n.split(": ", 1)[1] for n in facts.get("notes", [])
+                             if n.split(": ", 1)[0] == agent) if prefix in NOTED else ""
             for c, (suffix, t, y) in enumerate(_series(rec, prefix, agent)):
                 if name == ERROR[0]:
                     y = np.abs(y - _predicted(facts, t, c))
                     y = np.where(y > 0, y, np.nan)          # log axis: exact zeros left out
-                tag = f"agent {agent}{suffix}" + (f" ({label})" if len(runs) > 1 else "")
+                tag = (f"agent {agent}{suffix}" + (f" ({note})" if note else "")
+                       + (f" ({label})" if len(runs) > 1 else ""))
                 ax.plot(t, y, style, color=agent_colour(k), linewidth=1.2, label=tag)
         if (prefix == "x" and name != ERROR[0] and facts.get("predicted_outputs")
                 and rec is runs[0][1]):

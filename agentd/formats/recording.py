@@ -151,6 +151,8 @@ def run_facts(topo: Topology) -> dict:
             "series": [e for a in topo.agents for _, e in series_columns(topo, a.id)],
             "columns": [k for a in topo.agents for k, _ in series_columns(topo, a.id)],
             "topology": topo.effective or "?",
+            **({"notes": notes} if (notes := [f"{a.id}: {k} = {v:g}" for a in topo.agents
+                                              for k, v in a.plant.notes().items()]) else {}),
             **({} if predicted is None else {      # (an empty list is not recorded)
                 "predicted_outputs": list(predicted),
                 "predicted_start": list(topo.predicted_outputs(0.0))})}

@@ -28,7 +28,7 @@ class RecordingError(ValueError):
 FACTS = {"name": str, "order": int, "dt": float, "t_end": float, "agents": list,
          "predicted": float, "omega": list, "series": list, "columns": list}
 LIST_FACTS = ("agents", "omega", "series", "columns", "predicted_outputs", "predicted_start",
-              "outputs", "laws", "plants")
+              "outputs", "laws", "plants", "notes")
 """Run facts that are lists even when they hold one entry."""
 
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 import struct
 import sys
 from array import array
+from collections.abc import Callable
 
 import msgpack
 
@@ -157,23 +158,69 @@ def stage_record(size: int) -> struct.Struct:
 
 
 def encode_stage(agent: str, step: int, stage: int, *output: float) -> bytes:
-    return stage_record(len(output)).pack(VERSION, stage, step, *output) + agent.encode()
+    return stage_encoder(len(output))(agent, step, stage, *output)
+
+
+def stage_encoder(size: int) -> Callable[..., bytes]:
+    """encode_stage for records of `size` output components, bound once (the agent's hot
+    path): encode(agent, step, stage, *output)."""
+    pack = stage_record(size).pack
+    if size == 1:
+        def encode(agent: str, step: int, stage: int, x: float) -> bytes:
+            return pack(VERSION, stage, step, x) + agent.encode()
+    elif size == 2:
+        def encode(agent: str, step: int, stage: int, x: float, v: float) -> bytes:
+            return pack(VERSION, stage, step, x, v) + agent.encode()
+    else:
+        def encode(agent: str, step: int, stage: int, *output: float) -> bytes:
+            return pack(VERSION, stage, step, *output) + agent.encode()
+    return encode
 
 
 def decode_stage(payload: bytes, expected_sender: str, size: int) -> StageValue:
     """The stage value (`size` output components) of a record from `expected_sender`;
     WireError if it is not one."""
-    record = stage_record(size)
     sender = expected_sender.encode()
-    if sender and len(payload) == record.size + len(sender) and payload.endswith(sender):
-        fields = record.unpack_from(payload)                       # the hot path
-        if fields[0] == VERSION and fields[2] >= 0 and fields[1] < STAGES:
-            for c in fields[3:]:
-                if c - c != 0.0:              # inf or nan (cheaper than math.isfinite)
-                    break
-            else:
-                return _new_tuple(StageValue, (fields[2], fields[1], *fields[3:]))
+    if size == 1:                   # the hot path, unrolled for the common sizes 1 and 2
+        if len(payload) == 18 + len(sender) and sender and payload.endswith(sender):
+            ver, stage, step, x = _unpack_1(payload)
+            if ver == VERSION and step >= 0 and stage < STAGES and x - x == 0.0:
+                return _new_tuple(StageValue, (step, stage, x))
+    elif size == 2:
+        if len(payload) == 26 + len(sender) and sender and payload.endswith(sender):
+            ver, stage, step, x, v = _unpack_2(payload)
+            if (ver == VERSION and step >= 0 and stage < STAGES and x - x == 0.0
+                    and v - v == 0.0):
+                return _new_tuple(StageValue, (step, stage, x, v))
+    else:
+        fast = _fast.get(size) or _fast_decoder(size)
+        if sender and len(payload) == fast.size + len(sender) and payload.endswith(sender):
+            value = fast(payload)
+            if value is not None:
+                return value
     return _checked_stage(payload, expected_sender, size)
+
+
+_fast: dict[int, Callable[[bytes], StageValue | None]] = {}
+_unpack_1, _unpack_2 = stage_record(1).unpack_from, stage_record(2).unpack_from
+
+
+def _fast_decoder(size: int) -> Callable[[bytes], StageValue | None]:
+    """The hot path's decoder of a well-formed record of `size` (> 2) components, None
+    for any other."""
+    unpack = stage_record(size).unpack_from
+
+    def fast(payload: bytes) -> StageValue | None:
+        fields = unpack(payload)
+        if fields[0] != VERSION or fields[2] < 0 or fields[1] >= STAGES:
+            return None
+        for c in fields[3:]:
+            if c - c != 0.0:              # inf or nan (cheaper than math.isfinite)
+                return None
+        return _new_tuple(StageValue, (fields[2], fields[1], *fields[3:]))
+    fast.size = stage_record(size).size
+    _fast[size] = fast
+    return fast
 
 
 def _checked_stage(payload: bytes, expected_sender: str, size: int) -> StageValue:

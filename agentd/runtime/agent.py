@@ -251,8 +251,9 @@ class Agent:
 
     def _drive(self) -> None:
         node, me, rings = self.node, self.id, self._rings
-        put, encode, decode = self.stage_pub.put, wire.encode_stage, wire.decode_stage
         size = len(self.topo.outputs)
+        put, encode = self.stage_pub.put, wire.stage_encoder(size)
+        decode = wire.decode_stage
         if self.opts.publish_pause > 0:
             put = _Holder(put, self.opts.publish_pause)
         nudge_fetched = self._nudge_fetched
@@ -523,7 +524,7 @@ class Agent:
                 return EXIT_DISK             # the launcher names it (the `disk` event)
             except NonFiniteState as exc:
                 say(f"agent {self.id}: {exc}")
-                emit("non_finite", id=self.id, step=exc.step, t=exc.t)
+                emit("non_finite", id=self.id, step=exc.step, t=exc.t, what=exc.what)
                 self._publish_failure(str(exc))
                 return EXIT_RUN_FAILED
         if not released:

@@ -510,9 +510,9 @@ class Launcher:
             return EXIT_INTERRUPTED
         if self.failed or any(i not in results for i in local):
             names = ", ".join(f"{n} (exit {c})" for n, c in self.failed) or "unknown"
-            reasons = [f"agent {e['id']}: state became non-finite at step {e['step']} "
-                       f"(t = {e['t']:.6g} s)" for c in self.children for e in c.events
-                       if e.get("event") == "non_finite"]
+            reasons = [f"agent {e['id']}: {e.get('what', 'state became non-finite')} at step "
+                       f"{e['step']} (t = {e['t']:.6g} s)" for c in self.children
+                       for e in c.events if e.get("event") == "non_finite"]
             reasons = self._disk_reasons() + reasons
             reasons += [f"{n} exited with code {c}" for n, c in self.failed] + self.silent
             reasons += self._suspect(results.get("observer"))

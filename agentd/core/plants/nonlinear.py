@@ -51,6 +51,10 @@ class NonlinearPlant(Plant):
                               "in R^l_i)")]
         return []
 
+    def notes(self) -> dict[str, float]:
+        """sign(b_i), the unknown control direction, beside N(zeta_i) in the figures."""
+        return {"sign b": 1.0 if self.b > 0 else -1.0}
+
     def derivative(self, t: float, state: Sequence[float], u: Sequence[float],
                    ops: Any) -> list[float]:
         return plant_derivative(self.order, self.b, self.theta,

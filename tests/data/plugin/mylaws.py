@@ -57,3 +57,17 @@ class WrongLengthLaw(SaturatedConsensus):
 
 class MissingDerivative(Law):
     pass
+
+
+class LateRaisingLaw(SaturatedConsensus):
+    """Fine at the initial state, raises from t = 0.5 s on."""
+
+    def derivative(self, t, state, own, nbrs, weights, ops):
+        if t >= 0.5:
+            raise KeyError("broken after a while")
+        return super().derivative(t, state, own, nbrs, weights, ops)
+
+
+class WrongOutputPlant(CubicPlant):
+    def output(self, state):
+        return [state[0], state[0]]
