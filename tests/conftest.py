@@ -3,6 +3,7 @@ running the real `agentd` command line in a subprocess."""
 
 from __future__ import annotations
 
+import inspect
 import json
 import os
 import struct
@@ -25,6 +26,33 @@ def pytest_configure(config: pytest.Config) -> None:
     # The Rerun CLI would otherwise try to send usage analytics.
     subprocess.run([sys.executable, "-m", "rerun", "analytics", "disable"],
                    capture_output=True, check=False)
+
+
+# What starts an agentd process (or any child), or opens a real Zenoh session, from a test
+# or a fixture it uses: `plot` and `export` read a recording in a child process.
+_STARTS_PROCESSES = ("agentd(", "launch(", "run_cli(", "subprocess.", "Popen(",
+                     "launch_alongside(", 'cli.main(["launch"', '["plot"', '["export"',
+                     "read_isolated(", "open_session(")
+
+
+def _starts_processes(fn: object) -> bool:
+    try:
+        source = inspect.getsource(fn)
+    except (OSError, TypeError):
+        return False
+    return any(mark in source for mark in _STARTS_PROCESSES)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Mark `process` every test that starts a process, itself or through a fixture it
+    uses, so that `pytest -m "not process"` is the in-process tier whatever a test file
+    remembered to mark."""
+    for item in items:
+        fixtures = getattr(item, "_fixtureinfo", None)
+        defs = fixtures.name2fixturedefs if fixtures else {}
+        funcs = [getattr(item, "function", None)] + [d[-1].func for d in defs.values() if d]
+        if any(_starts_processes(fn) for fn in funcs if fn is not None):
+            item.add_marker(pytest.mark.process)
 
 
 @pytest.fixture(autouse=True, scope="session")

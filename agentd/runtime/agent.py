@@ -33,6 +33,7 @@ from agentd.core.node import AgentNode, build_node
 from agentd.core.schedule import STAGES, exchanges_among
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
 from agentd.runtime.pacing import Pacer
 from agentd.runtime.patience import Patience
@@ -41,7 +42,9 @@ from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT, EXIT_DISK = 0, 3, 4, 5, 8
+EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT, EXIT_DISK = (
+    ExitCode.OK, ExitCode.START_TIMEOUT, ExitCode.RUN_FAILED, ExitCode.END_TIMEOUT,
+    ExitCode.DISK)
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
 WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
 RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window,

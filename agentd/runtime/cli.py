@@ -30,12 +30,13 @@ from agentd.formats.topology import (
 )
 from agentd.runtime import paths
 from agentd.runtime.errors import InputError
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.network_checks import host_part, network, secure_network
 from agentd.runtime.placement import MESH_LIMIT, PLACEMENTS
 from agentd.runtime.zenoh_config import ZenohConfigError
 
-EXIT_BAD_INPUT = 2
-EXIT_RUN_FAILED = 4
+EXIT_BAD_INPUT = ExitCode.BAD_INPUT
+EXIT_RUN_FAILED = ExitCode.RUN_FAILED
 OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
              "checkpoint_every")
 TEXT_OVERRIDES = ("coupling", "restart")
@@ -397,7 +398,7 @@ def cmd_keys(args: argparse.Namespace) -> int:
         raise InputError(str(exc)) from None
     for path in written:
         print(path)
-    return 0
+    return ExitCode.OK
 
 
 def cmd_launch(args: argparse.Namespace) -> int:
@@ -475,7 +476,7 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         summary=summary, error_estimate=estimate,
         final_state={i: results.final(topo.outputs, finals[i], y)
                      for i, y in traj.final_state.items()}))
-    return 0 if summary["reached"] else 1
+    return ExitCode.OK if summary["reached"] else ExitCode.NOT_REACHED
 
 
 def _error_estimate(args: argparse.Namespace, topo: Topology, traj=None) -> dict | None:
@@ -536,7 +537,7 @@ def cmd_check(args: argparse.Namespace) -> int:
         print(f"predicted consensus point ({', '.join(topo.outputs)}) at t_end = "
               f"[{', '.join(f'{p:.15g}' for p in point)}]")
     _write_json(args.json, results.document("check", topo, "ok"))
-    return 0
+    return ExitCode.OK
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
@@ -611,7 +612,7 @@ def cmd_plot(args: argparse.Namespace) -> int:
     for path, rec in runs:
         for _, t, text in rec.failures:
             print(f"{path}: the run failed at t = {t:.6g} s: {text} (marked in the figures)")
-    return 0
+    return ExitCode.OK
 
 
 def cmd_export(args: argparse.Namespace) -> int:
@@ -629,7 +630,7 @@ def cmd_export(args: argparse.Namespace) -> int:
         raise paths.OutputError(f"{args.output}: -o: cannot write "
                                 f"({exc.strerror or exc})") from None
     print(f"wrote {rows} rows to {args.output}")
-    return 0
+    return ExitCode.OK
 
 
 COMMANDS = {"launch": cmd_launch, "keys": cmd_keys, "simulate": cmd_simulate, "check": cmd_check,
@@ -664,7 +665,7 @@ def main(argv: list[str] | None = None) -> int:
         # The reader went away (`agentd simulate ... | head`): stop quietly.
         devnull = os.open(os.devnull, os.O_WRONLY)
         os.dup2(devnull, sys.stdout.fileno())
-        return 0
+        return ExitCode.OK
     for problem in problems:
         print(f"error: {printable(problem)}", file=sys.stderr)
     _bad_input_json(args, problems)

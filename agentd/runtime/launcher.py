@@ -40,6 +40,7 @@ from agentd.core.summary import format_table, summarize
 from agentd.formats import results as results_doc
 from agentd.formats import wire
 from agentd.runtime.agent import EXIT_START_TIMEOUT
+from agentd.runtime.exit_codes import NOT_RESTARTED, ExitCode
 from agentd.runtime.lifecycle import PARENT_ENV, say, show
 from agentd.runtime.observer import EXIT_SUSPECT as EXIT_RECORDING_SUSPECT
 from agentd.runtime.placement import (
@@ -53,21 +54,19 @@ from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 from agentd.runtime.zygote import ForkedProcess, Zygote
 
-EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = 0, 1, 3, 130
+EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = (
+    ExitCode.OK, ExitCode.NOT_REACHED, ExitCode.CHILD_FAILED, ExitCode.INTERRUPTED)
 STOP_GRACE_S = 5.0
 OBSERVER_GRACE_S = 20.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
 REPORT_GRACE_S = 5.0          # after a start-barrier failure: time for the others' reports
-# Exit codes a restart cannot mend: bad input, nobody at the start barrier, the end not
-# confirmed (its neighbours or the observer are gone), a run directory it cannot write.
-NOT_RESTARTED = (2, 3, 5, 8)
 HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is killed, once it
                               # has spoken; before its first line it has start_timeout (a
                               # restarted observer reads the recording so far first)
 SILENT_AFTER_S = 1.5          # a live child reports every 0.5 s: silent this long when the
                               # run fails, it is named as the likely cause (a stopped agent)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
-EXIT_BAD_INPUT = 2
+EXIT_BAD_INPUT = ExitCode.BAD_INPUT
 PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
 
 

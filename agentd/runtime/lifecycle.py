@@ -17,10 +17,11 @@ import sys
 import threading
 from collections.abc import Awaitable, Callable
 
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.placement import pin_self
 from agentd.runtime.signals import SignalBridge
 
-EXIT_SIGNAL = 130
+EXIT_SIGNAL = ExitCode.INTERRUPTED
 PARENT_ENV = "AGENTD_PARENT_PID"   # set by the launcher for its children
 PR_SET_PDEATHSIG = 1
 PR_SET_NAME = 15

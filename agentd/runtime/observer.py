@@ -33,11 +33,13 @@ from agentd.core import telemetry_check
 from agentd.core.samples import TelemetryBatch, batch_count, column_keys
 from agentd.core.spec import Topology
 from agentd.formats import wire
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.lifecycle import emit, run_process, say
 from agentd.runtime.presence import Presence, wait_until
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-EXIT_OK, EXIT_INCOMPLETE, EXIT_SUSPECT, EXIT_UNWRITABLE = 0, 6, 7, 8
+EXIT_OK, EXIT_INCOMPLETE, EXIT_SUSPECT, EXIT_UNWRITABLE = (
+    ExitCode.OK, ExitCode.RECORDING_INCOMPLETE, ExitCode.RECORDING_SUSPECT, ExitCode.DISK)
 MAX_FAILURES = 64             # failure marks per run (a restarted agent may fail again)
 RING_CAPACITY = 4096          # telemetry batches held between two polls
 ASK_AGAIN_S = 1.0             # how often missing batches are asked for
