@@ -516,8 +516,8 @@ def test_a_full_run_directory_is_named_once(restart, tiny_disk, tmp_path):
 def batch_like(topo, agent: str, k: int, x: float = 99.0, size: int | None = None,
                first: int | None = None, sender: str | None = None) -> TelemetryBatch:
     s = topo.settings
-    first = k * s.telemetry_batch if first is None else first
-    count = size or min(s.telemetry_batch, s.n_steps + 1 - first)
+    first = k * topo.deployment.telemetry_batch if first is None else first
+    count = size or min(topo.deployment.telemetry_batch, s.n_steps + 1 - first)
     cols = {c: array("d", [x] * count) for c in column_keys(topo.agent(agent).series)}
     cols["t"] = array("d", [(first + n) * s.dt for n in range(count)])
     return TelemetryBatch(sender or agent, first, count,
@@ -532,7 +532,7 @@ def test_only_batches_consistent_with_the_run_are_accepted():
 
     def why(batch: TelemetryBatch, key_agent: str = "4") -> str | None:
         return telemetry_check.inconsistency(batch, key_agent, keys, s.n_steps,
-                                             s.telemetry_batch, s.dt)
+                                             topo.deployment.telemetry_batch, s.dt)
     assert why(batch_like(topo, "4", 3)) is None
     assert why(batch_like(topo, "4", 10)) is None                   # the last: 1 sample
     assert why(batch_like(topo, "1", 3), "4") == "wrong sender"
@@ -546,7 +546,8 @@ def test_only_batches_consistent_with_the_run_are_accepted():
     off.final = True
     assert why(off) == "wrong final flag"
     assert telemetry_check.inconsistency(batch_like(topo, "4", 3), "4", (*keys, "extra"),
-                                         s.n_steps, s.telemetry_batch, s.dt) == "wrong series"
+                                         s.n_steps, topo.deployment.telemetry_batch,
+                                         s.dt) == "wrong series"
     renamed = batch_like(topo, "4", 3)
     renamed.columns["zz"] = renamed.columns.pop("zeta")
     assert why(renamed) == "wrong series"

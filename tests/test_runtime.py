@@ -21,6 +21,7 @@ from agentd.core.reference import simulate
 from agentd.formats import rrd, wire
 from agentd.formats.recording import signal_paths
 from agentd.formats.topology import load, with_overrides
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
@@ -239,7 +240,7 @@ def test_missing_neighbour_gives_a_clear_error_not_a_hang(tmp_path):
     t0 = time.monotonic()
     result = agentd("agent", FIRST, "--id", "1", "--run-id", f"alone-{os.getpid()}",
                     "--start-timeout", "1.5", timeout=60)
-    assert result.returncode == 3
+    assert result.returncode == ExitCode.START_TIMEOUT
     assert "agent 1: after 1.5 s still missing: agent 2, agent 4" in result.stderr
     assert time.monotonic() - t0 < 30
 

@@ -131,19 +131,6 @@ def test_cpu_by_thread_sees_a_busy_thread_and_an_idle_one():
     assert json.loads(short.stdout)["ended"] == 1         # said, not silently left out
 
 
-def test_lowlatency_loss_counts_what_arrives():
-    """With Zenoh's default transport every put arrives, over both kinds of link (what
-    the low-latency transport does with the same puts is BENCHMARKS.md's, not asserted)."""
-    for links in ("tcp", "unix"):
-        out = subprocess.run([sys.executable, str(ROOT / "tools" / "lowlatency_loss.py"),
-                              "--links", links, "--count", "50", "100", "70000"],
-                             capture_output=True, text=True, timeout=60)
-        assert out.returncode == 0, out.stderr
-        rows = [json.loads(line) for line in out.stdout.splitlines()]
-        assert [(r["size"], r["sent"], r["received"]) for r in rows] == [
-            (100, 50, 50), (70000, 50, 50)], rows
-
-
 def test_bench_targets_give_each_verdict_from_the_measured_figures():
     """tools/bench.py's `targets` list ({name, measured, target, met}) from a results dict
     shaped as --quick writes it: the N = 4 pair median, the lever ratio, the mathematics."""

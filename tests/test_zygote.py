@@ -73,8 +73,8 @@ def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_p
 
 def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_is_gone(
         monkeypatch):
-    from agentd.runtime import zygote as zygote_module
-    from agentd.runtime.zygote import Zygote
+    from agentd.runtime import zygote_client as zygote_module
+    from agentd.runtime.zygote_client import Zygote
     monkeypatch.setattr(zygote_module, "SPAWN_TIMEOUT_S", 1.0)
 
     async def scenario() -> None:

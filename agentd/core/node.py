@@ -59,9 +59,9 @@ class Conflict(NamedTuple):
 
 class AgentNode:
     def __init__(self, spec: AgentSpec, in_neighbours: Sequence[tuple[str, float]],
-                 settings: RunSettings, *, max_lead_steps: int = 64,
-                 window_steps: int = 64, snapshot_steps: int | None = None,
-                 traced: bool = True) -> None:
+                 settings: RunSettings, *, telemetry_batch: int = 100,
+                 max_lead_steps: int = 64, window_steps: int = 64,
+                 snapshot_steps: int | None = None, traced: bool = True) -> None:
         self.id = spec.id
         self.settings = settings
         self.neighbours = tuple(j for j, _ in in_neighbours)
@@ -90,7 +90,7 @@ class AgentNode:
         self.conflict: Conflict | None = None
         self._window: list[StageValue | None] = [None] * self.window_size
         self._batch_first = 0              # sample index where the current batch starts
-        self._batch_size = settings.telemetry_batch
+        self._batch_size = telemetry_batch
         self._batches: list[TelemetryBatch] = []
 
     # -- the lockstep ----------------------------------------------------------------------
@@ -307,6 +307,7 @@ def build_node(topo: Topology, agent_id: str) -> AgentNode:
     from a checkpoint is at most checkpoint_every steps behind, so the lead bound and the
     served window are max(64, N + 1) + checkpoint_every steps."""
     lead = max(64, len(topo.agents) + 1)
-    steps = lead + topo.settings.checkpoint_every
+    steps = lead + topo.deployment.checkpoint_every
     return AgentNode(topo.agent(agent_id), topo.graph.in_neighbours(agent_id), topo.settings,
+                     telemetry_batch=topo.deployment.telemetry_batch,
                      max_lead_steps=steps, window_steps=steps, snapshot_steps=lead)

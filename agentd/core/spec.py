@@ -48,19 +48,28 @@ class AgentSpec:
 
 @dataclass(frozen=True)
 class RunSettings:
+    """The problem: what every runner computes the same floats from."""
+
     order: int                      # the default order of the agents' plants
     dt: float
     t_end: float
     tolerance: float
     coupling: str = "exact"
-    telemetry_batch: int = 100
-    checkpoint_every: int = 500     # steps between an agent's checkpoints (restart, resume)
-    restart: str = "never"          # what the launcher does when a process fails
-    max_restarts: int = 3           # per process, with restart = "on-failure"
 
     @property
     def n_steps(self) -> int:
         return round(self.t_end / self.dt)
+
+
+@dataclass(frozen=True)
+class Deployment:
+    """How a run is carried out, not what it computes: telemetry batches, checkpoints and
+    the launcher's restart policy (the file's [run] table holds both)."""
+
+    telemetry_batch: int = 100      # samples per telemetry batch
+    checkpoint_every: int = 500     # steps between an agent's checkpoints (restart, resume)
+    restart: str = "never"          # what the launcher does when a process fails
+    max_restarts: int = 3           # per process, with restart = "on-failure"
 
 
 @dataclass(frozen=True)
@@ -86,6 +95,7 @@ class Topology:
     graph: Graph
     hosts: tuple[HostSpec, ...] = ()   # empty: no [hosts] table (one host runs everything)
     effective: str = ""                # the file's data after overrides, as TOML
+    deployment: Deployment = Deployment()
 
     def host(self, name: str) -> HostSpec | None:
         return next((h for h in self.hosts if h.name == name), None)

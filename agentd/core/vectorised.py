@@ -8,7 +8,7 @@ grouped by their number of parameters l_i (arrays need equal shapes) and regress
 expression. The coupling xi = L x is a sparse product over the edge list
 (numpy.bincount: no scipy needed). Results agree with the per-agent reference solver to
 rounding (numpy's transcendental functions and summation order differ from math's), so the
-bit-for-bit checks use agentd.reference; this solver is for speed and what-ifs.
+bit-for-bit checks use agentd.core.reference; this solver is for speed and what-ifs.
 """
 
 from __future__ import annotations

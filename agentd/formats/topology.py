@@ -1,6 +1,6 @@
 """Topology files (TOML): agents, plants, gains, edges and run settings, fully validated.
 
-Loading never executes anything from the file; regressors go through agentd.expr. Every
+Loading never executes anything from the file; regressors go through agentd.core.expr. Every
 problem is reported as "<file>: <where>: <field>: <reason>", all of them at once.
 """
 
@@ -26,6 +26,7 @@ from agentd.core.spec import (
     COUPLINGS,
     RESTART_POLICIES,
     AgentSpec,
+    Deployment,
     HostSpec,
     RunSettings,
     Topology,
@@ -245,8 +246,8 @@ def _entry(items: list, part: str, name: str) -> int | None:
 
 # The last file load() validated: (path, its bytes, limits, the Topology). The same bytes
 # give the same frozen Topology, so it is handed out again without parsing: a launcher's
-# zygote loads the file once and every child it forks inherits this (at 64 agents the
-# parse, ~45 ms each, was a third of a child's start-up CPU). The file is read every time.
+# zygote loads the file once and every child it forks inherits this (the parse is a large
+# part of a child's start-up at 64 agents). The file is read every time.
 _last_loaded: tuple[str, bytes, Limits, tuple[str, ...], Topology] | None = None
 
 
@@ -258,7 +259,7 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
     run = c.table(data, "run", "file")
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
                     "checkpoint_every", "restart", "max_restarts"}, "[run]", "run.")
-    settings = _settings(c, run)
+    settings, deployment = _settings(c, run)
     order = settings.order if settings else None
     defaults = c.table(data, "defaults", "file", required=False)
 
@@ -307,7 +308,8 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
         raise TopologyError(c.problems)
     orders = {a.plant.order for a in agents}
     settings = replace(settings, order=max(orders))
-    topo = Topology(path, name, settings, tuple(agents), graph, hosts, to_toml(data))
+    topo = Topology(path, name, settings, tuple(agents), graph, hosts, to_toml(data),
+                    deployment)
     _check_initial_values(c, topo)
     _check_predicted_point(c, topo)
     if c.problems:
@@ -472,7 +474,7 @@ def _plugin_label(kind: str, name) -> str:
     return f"{kind} {name.name!r}{where}"
 
 
-def _settings(c: _Checker, run: dict) -> RunSettings | None:
+def _settings(c: _Checker, run: dict) -> tuple[RunSettings | None, Deployment]:
     before = len(c.problems)
     order = run.get("order")
     if order is not None and (order not in (1, 2) or isinstance(order, bool)):
@@ -486,23 +488,25 @@ def _settings(c: _Checker, run: dict) -> RunSettings | None:
     batch = run.get("telemetry_batch", 100)
     if isinstance(batch, bool) or not isinstance(batch, int) or batch < 1:
         c.fail("[run]", "run.telemetry_batch", f"must be an integer >= 1, got {batch!r}")
-    every = run.get("checkpoint_every", RunSettings.checkpoint_every)
+    every = run.get("checkpoint_every", Deployment.checkpoint_every)
     if isinstance(every, bool) or not isinstance(every, int) or not 0 <= every <= 100_000:
         c.fail("[run]", "run.checkpoint_every", f"must be an integer in 0..100000 (0: no "
                                                 f"checkpoints), got {every!r}")
     restart = run.get("restart", "never")
     if restart not in RESTART_POLICIES:
         c.fail("[run]", "run.restart", f"must be one of {RESTART_POLICIES}, got {restart!r}")
-    most = run.get("max_restarts", RunSettings.max_restarts)
+    most = run.get("max_restarts", Deployment.max_restarts)
     if isinstance(most, bool) or not isinstance(most, int) or not 0 <= most <= 1000:
         c.fail("[run]", "run.max_restarts", f"must be an integer in 0..1000, got {most!r}")
     if len(c.problems) > before:
-        return None
-    settings = RunSettings(order or 1, dt, t_end, tol, coupling, batch, every, restart, most)
-    return _check_grid(c, settings, "[run]")
+        return None, Deployment()
+    settings = RunSettings(order or 1, dt, t_end, tol, coupling)
+    deployment = Deployment(batch, every, restart, most)
+    return _check_grid(c, settings, deployment, "[run]"), deployment
 
 
-def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
+def _check_grid(c: _Checker, s: RunSettings, d: Deployment, where: str
+                ) -> RunSettings | None:
     flag = "--" if where == "command line" else "run."
     bad = False
     if s.dt < MIN_DT:
@@ -523,7 +527,7 @@ def _check_grid(c: _Checker, s: RunSettings, where: str) -> RunSettings | None:
         c.fail(where, "run.t_end", f"must be a whole number of steps dt={s.dt!r}, "
                                    f"got t_end={s.t_end!r}")
         return None
-    if s.restart == "on-failure" and s.checkpoint_every == 0:
+    if d.restart == "on-failure" and d.checkpoint_every == 0:
         # Restarted from t = 0, an agent would need values its neighbours no longer serve:
         # they would all wait out the 30 s stall timeout and restart from t = 0 too.
         c.fail(where, "--checkpoint-every" if flag == "--" else "run.checkpoint_every",
@@ -555,12 +559,18 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
                    f"must be an integer in 0..{most} (as in [run])")
     if c.problems:
         raise TopologyError(c.problems)
-    settings = _check_grid(c, replace(topo.settings, **changes), "command line")
+    deployed = {k: v for k, v in changes.items() if k in DEPLOYMENT_FIELDS}
+    problem = {k: v for k, v in changes.items() if k not in DEPLOYMENT_FIELDS}
+    deployment = replace(topo.deployment, **deployed)
+    settings = _check_grid(c, replace(topo.settings, **problem), deployment, "command line")
     if settings is None:
         raise TopologyError(c.problems)
     data = tomllib.loads(topo.effective) if topo.effective else {}
     data.setdefault("run", {}).update(changes)
-    return replace(topo, settings=settings, effective=to_toml(data))
+    return replace(topo, settings=settings, deployment=deployment, effective=to_toml(data))
+
+
+DEPLOYMENT_FIELDS = ("telemetry_batch", "checkpoint_every", "restart", "max_restarts")
 
 
 def _agent(c: _Checker, raw: Any, k: int, order: int | None, defaults: dict, seen: set[str],

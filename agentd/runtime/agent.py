@@ -30,9 +30,10 @@ import zenoh
 
 from agentd.core.closed_loop import NonFiniteState
 from agentd.core.node import AgentNode, build_node
-from agentd.core.schedule import STAGES, exchanges_among
+from agentd.core.schedule import STAGES, exchanges_among, tag_of
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
+from agentd.runtime import faults
 from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
 from agentd.runtime.pacing import Pacer
@@ -52,9 +53,7 @@ RECOVERY_MAX_S = 1.0          # or up to this long while values come late (patie
 RECOVERY_HALF_LIFE_S = 5.0
 NUDGE_MEMORY = 4096           # (sender, tag) fetched by nudges, to recognise needless ones
 NUDGE_FETCH = 8               # tags a nudge asks for: a late value's successors are late
-                              # too (64 of them were fetched again on a ring of 64 agents);
-                              # a gap (a later value in) still asks for wire.MAX_PER_QUERY
-PAUSE_EVERY = 16              # testing: --test-publish-pause holds every 16th stage value
+                              # too; a gap (a later value in) asks for wire.MAX_PER_QUERY
 FETCH_TIMEOUT_S = 1.0
 LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per step
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
@@ -112,7 +111,7 @@ class Agent:
         self._nudge_fetched: set[tuple[str, int]] = set()
         self._failure: BaseException | None = None
         self._recover_due = False
-        self._discard = _Discarder(opts.drop_fraction, agent_id)
+        self._discard = faults.Discarder(opts.drop_fraction, agent_id)
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
         self._catching_up: set[str] = set()   # resumed: in-neighbours still to catch up on
         self.resumed_from: int | None = None
@@ -238,7 +237,7 @@ class Agent:
     def _publish_batches(self) -> None:
         for batch in self.node.take_batches():
             payload = wire.encode_telemetry(batch)
-            self.history.add(batch.first // self.topo.settings.telemetry_batch, payload)
+            self.history.add(batch.first // self.topo.deployment.telemetry_batch, payload)
             self.telemetry_pub.put(payload)
 
     def _lockstep(self) -> None:
@@ -258,11 +257,11 @@ class Agent:
         put, encode = self.stage_pub.put, wire.stage_encoder(size)
         decode = wire.decode_stage
         if self.opts.publish_pause > 0:
-            put = _Holder(put, self.opts.publish_pause)
+            put = faults.Holder(put, self.opts.publish_pause)
         nudge_fetched = self._nudge_fetched
         outgoing, missing, advance = node.outgoing, node.missing, node.advance
         discard = self._discard if self.opts.drop_fraction > 0 else None
-        every = STAGES * self.topo.settings.checkpoint_every if self.opts.run_dir else 0
+        every = STAGES * self.topo.deployment.checkpoint_every if self.opts.run_dir else 0
         gap_fetched, final = -1, node.final
         n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
         pacer = self.pacer
@@ -316,8 +315,8 @@ class Agent:
                             if node.conflict is not None:
                                 raise ConflictingValues(self._conflict_text())
                             if nudge_fetched and reason == "stale tag":
-                                self._note_twin(j, value.step * STAGES + value.stage)
-                        if (value.step * STAGES + value.stage > node.tag
+                                self._note_twin(j, tag_of(value[0], value[1]))
+                        if (tag_of(value[0], value[1]) > node.tag
                                 and gap_fetched != node.tag and node.waits_after_gap(j)):
                             gap_fetched = node.tag          # once per awaited tag: a flood
                             self._fetch(j, node.tag)        # of future tags costs one query
@@ -360,7 +359,7 @@ class Agent:
                     self.recovered_by_nudge += 1
                     if len(self._nudge_fetched) >= NUDGE_MEMORY:
                         self._nudge_fetched.clear()
-                    self._nudge_fetched.add((j, value.step * STAGES + value.stage))
+                    self._nudge_fetched.add((j, tag_of(value[0], value[1])))
             if self.node.conflict is not None:
                 raise ConflictingValues(self._conflict_text())
         return got
@@ -548,37 +547,6 @@ class Agent:
              cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return EXIT_OK if released else EXIT_END_TIMEOUT
-
-
-class _Discarder:
-    """Testing aid: discards a fixed, reproducible share of received stage values, as a
-    lossy link or an overflowing buffer would, so that recovery is exercised."""
-
-    def __init__(self, fraction: float, seed: str) -> None:
-        import random
-        self.fraction, self.count = fraction, 0
-        self._rng = random.Random(seed)
-
-    def __call__(self, payload: bytes) -> bool:
-        if self.fraction <= 0.0 or self._rng.random() >= self.fraction:
-            return False
-        self.count += 1
-        return True
-
-
-class _Holder:
-    """Testing aid: holds every PAUSE_EVERY-th stage value for `seconds` after it entered
-    the served window and before it is sent, as a slow link or a starved CPU would: the
-    value comes late but is not lost."""
-
-    def __init__(self, put, seconds: float) -> None:
-        self.put, self.seconds, self.count = put, seconds, 0
-
-    def __call__(self, payload: bytes) -> None:
-        self.count += 1
-        if self.count % PAUSE_EVERY == 0:
-            time.sleep(self.seconds)
-        self.put(payload)
 
 
 def main(topo: Topology, agent_id: str, opts: AgentOptions, net: NetworkOptions) -> int:

@@ -17,7 +17,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 
-from agentd.core.spec import RunSettings, Topology
+from agentd.core.spec import Deployment, Topology
 from agentd.formats import results
 from agentd.formats.topology import (
     DEFAULT_LIMITS,
@@ -106,7 +106,7 @@ def _parser() -> argparse.ArgumentParser:
         g.add_argument("--max-restarts", help="restarts per process before the run fails "
                        "(default 3)")
         g.add_argument("--checkpoint-every", help="steps between an agent's checkpoints "
-                       f"(default {RunSettings.checkpoint_every})")
+                       f"(default {Deployment.checkpoint_every})")
         g.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                        help="set any field of the file, validated as the file is: "
                             "defaults.gamma=0.2, agents.3.x0=1.5, "
@@ -552,7 +552,7 @@ def cmd_agent(args: argparse.Namespace) -> int:
                               drop_fraction=args.test_drop_fraction or 0.0,
                               publish_pause=args.test_publish_pause or 0.0,
                               run_dir=args.run_dir, resume=args.resume,
-                              tolerate_departures=(topo.settings.restart == "on-failure"
+                              tolerate_departures=(topo.deployment.restart == "on-failure"
                                                    or args.resume))
     return agent.main(topo, args.id, opts, network(args))
 

@@ -39,10 +39,8 @@ from agentd.core.spec import Topology
 from agentd.core.summary import format_table, summarize
 from agentd.formats import results as results_doc
 from agentd.formats import wire
-from agentd.runtime.agent import EXIT_START_TIMEOUT
 from agentd.runtime.exit_codes import NOT_RESTARTED, ExitCode
 from agentd.runtime.lifecycle import PARENT_ENV, say, show
-from agentd.runtime.observer import EXIT_SUSPECT as EXIT_RECORDING_SUSPECT
 from agentd.runtime.placement import (
     MESH_LIMIT,
     child_environment,
@@ -52,7 +50,7 @@ from agentd.runtime.placement import (
 )
 from agentd.runtime.signals import SignalBridge
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
-from agentd.runtime.zygote import ForkedProcess, Zygote
+from agentd.runtime.zygote_client import ForkedProcess, Zygote
 
 EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = (
     ExitCode.OK, ExitCode.NOT_REACHED, ExitCode.CHILD_FAILED, ExitCode.INTERRUPTED)
@@ -198,12 +196,12 @@ class Launcher:
         while True:
             await asyncio.gather(self._read_events(child), self._relay_stderr(child))
             code = await child.proc.wait()
-            if (code in (0, EXIT_RECORDING_SUSPECT) or self._stop.is_set()
+            if (code in (ExitCode.OK, ExitCode.RECORDING_SUSPECT) or self._stop.is_set()
                     or not self._may_restart(child, code)):
                 break
             child.restarts += 1
             self._say(f"launcher: {child.name} {_ended(code)}; restarting it "
-                      f"({child.restarts} of {self.topo.settings.max_restarts}), it resumes "
+                      f"({child.restarts} of {self.topo.deployment.max_restarts}), it resumes "
                       "from its checkpoint")
             cmd = child.command if "--resume" in child.command else [*child.command,
                                                                       "--resume"]
@@ -211,11 +209,11 @@ class Launcher:
             child.proc = await self._start(cmd)
         if code == 0 or self._stop.is_set():
             return
-        if code == EXIT_RECORDING_SUSPECT and child.name == "observer":
+        if code == ExitCode.RECORDING_SUSPECT and child.name == "observer":
             return                    # complete, and reported in _report (status suspect)
         self.failed.append((child.name, code))
         self._note_silent()
-        if code == EXIT_START_TIMEOUT:
+        if code == ExitCode.START_TIMEOUT:
             # The others are at their own start barriers: let each one report whom it
             # missed (bounded), then stop the rest.
             self._say(f"launcher: {child.name} gave up at the start barrier")
@@ -256,7 +254,7 @@ class Launcher:
                 self._say(f"launcher: {self.silent[-1]}")
 
     def _may_restart(self, child: Child, code: int) -> bool:
-        s = self.topo.settings
+        s = self.topo.deployment
         if s.restart != "on-failure" or code in NOT_RESTARTED:
             return False
         if child.restarts >= s.max_restarts:
@@ -270,7 +268,7 @@ class Launcher:
         a live agent or observer reports every 0.5 s) is killed, and so restarted; one that
         has not spoken since it started gets the start timeout (start-up on a loaded machine,
         a restarted observer reading the recording so far, can take longer than 5 s)."""
-        if self.topo.settings.restart != "on-failure":
+        if self.topo.deployment.restart != "on-failure":
             return
         while True:
             await asyncio.sleep(0.5)
@@ -314,7 +312,7 @@ class Launcher:
             observer = next((c for c in self.children if c.name == "observer"), None)
             if observer is not None:      # how far the recording is (its batches so far)
                 total = len(self.topo.agents) * batch_count(steps,
-                                                            self.topo.settings.telemetry_batch)
+                                                            self.topo.deployment.telemetry_batch)
                 line += f"  recorded {observer.step}/{total} batches"
             say(f"\r{line}" if tty else line, end="" if tty else "\n")
 
@@ -516,7 +514,7 @@ class Launcher:
             reasons += [f"{n} exited with code {c}" for n, c in self.failed] + self.silent
             reasons += self._suspect(results.get("observer"))
             self._say(f"launcher: run failed: {reasons[0] if reasons else names}")
-            if any(c == EXIT_START_TIMEOUT for _, c in self.failed):
+            if any(c == ExitCode.START_TIMEOUT for _, c in self.failed):
                 self._say(self._where_we_looked())
             self._write_json({"status": "failed", "reasons": reasons, **base})
             return EXIT_CHILD_FAILED
@@ -570,7 +568,7 @@ class Launcher:
         """The observer's conflicts (telemetry batches that differed from recorded ones:
         somebody else published on an agent's key) as reasons; none: []."""
         conflicts = (observer or {}).get("conflicts") or {}
-        size = self.topo.settings.telemetry_batch
+        size = self.topo.deployment.telemetry_batch
         return [f"recording suspect: agent {a}: {len(ks)} telemetry batches differ from the "
                 f"recorded ones (steps {ks[0] * size}-{ks[-1] * size + size - 1}); another "
                 "process published on its key" for a, ks in sorted(conflicts.items()) if ks]

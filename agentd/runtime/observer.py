@@ -84,7 +84,7 @@ class Observer:
     def __init__(self, topo: Topology, opts: ObserverOptions, net: NetworkOptions) -> None:
         self.topo, self.opts, self.net = topo, opts, net
         s = topo.settings
-        self.expected = batch_count(s.n_steps, s.telemetry_batch)
+        self.expected = batch_count(s.n_steps, self.topo.deployment.telemetry_batch)
         self.agents = {a.id: AgentRecord() for a in topo.agents}
         self.bad_messages = 0
         self.refused = dict.fromkeys(telemetry_check.REFUSALS, 0)
@@ -113,12 +113,12 @@ class Observer:
             return self._refuse("malformed")
         s = self.topo.settings
         sender = wire.telemetry_sender(self.opts.run_id, key)
-        why = telemetry_check.inconsistency(batch, sender, self._keys.get(sender),
-                                            s.n_steps, s.telemetry_batch, s.dt)
+        why = telemetry_check.inconsistency(batch, sender, self._keys.get(sender), s.n_steps,
+                                            self.topo.deployment.telemetry_batch, s.dt)
         if why is not None:
             return self._refuse(why)
         rec = self.agents[batch.agent]
-        k = batch.first // s.telemetry_batch
+        k = batch.first // self.topo.deployment.telemetry_batch
         if batch.failure is not None:
             return self._failed(rec, k, batch)
         digest = telemetry_check.batch_digest(batch)
@@ -434,7 +434,7 @@ class Observer:
         return {a: sorted(r.conflicts) for a, r in self.agents.items() if r.conflicts}
 
     def _conflict_text(self) -> str:
-        size = self.topo.settings.telemetry_batch
+        size = self.topo.deployment.telemetry_batch
         return "; ".join(f"agent {a}: {len(ks)} telemetry batches differ from the recorded "
                          f"ones (steps {ks[0] * size}-{ks[-1] * size + size - 1})"
                          for a, ks in self._conflicts().items())
@@ -479,7 +479,7 @@ class Observer:
                 recorded.setdefault(entity, []).append((steps, values))
             for agent_id, found in got.digests.items():
                 digested.setdefault(agent_id, {}).update(found)
-        size = self.topo.settings.telemetry_batch
+        size = self.topo.deployment.telemetry_batch
         n_steps = self.topo.settings.n_steps
         for agent_id, rec in self.agents.items():
             signals = self._layout.signal_paths(self.topo, agent_id)

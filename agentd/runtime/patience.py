@@ -6,10 +6,9 @@ or the lockstep waits for nothing. A value that is merely late (64 agents sharin
 a slow link) arrives anyway, and fetching it is needless work: a query through the network,
 an answer, and the same value dropped as stale when it lands. The agent counts those
 needless fetches; each of them doubles the patience (up to a cap), and without them it decays
-back to the base with a fixed half-life. (Until 2026-12-18 a tick doubled it once however
-many had come: on a ring of 64 agents on 2 CPUs the first 10 s of a 20 s run went at a
-third of the rate while it adapted, README "Failure behaviour".) A lost value after quiet
-times is fetched within the base time; under sustained lateness a loss costs at most the cap.
+back to the base with a fixed half-life; each needless fetch counts, so the patience
+adapts within a few ticks however many come at once. A lost value after quiet times is
+fetched within the base time; under sustained lateness a loss costs at most the cap.
 """
 
 from __future__ import annotations

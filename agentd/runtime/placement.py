@@ -33,21 +33,15 @@ from __future__ import annotations
 import os
 from collections.abc import Iterable, Sequence
 
-# Above this many local processes the children no longer form a full mesh of peers (n - 1
-# links each). Measured on 2 cores (ring with chords, exact): at 32 agents clients of the
-# hub (a Zenoh router) gave 1.6x the lockstep rate with 30 % less CPU and 39 instead of 47
-# MB per process; at 16 both are alike; at 4 the mesh is 2x faster. Since 2026-12-19 the
-# sparse mesh (`sparse_links`) replaces the hub there: one hop per message instead of two,
-# and no router process on the path. Ring of 64, 1200 steps: run time 19.3-24.6 s against
-# 29.2-30.0 s through the hub; with chords 49.2 s against 74.5 s (BENCHMARKS.md, tenth pass).
+# Above this many local processes the children do not form a full mesh of peers (n - 1
+# links each) but a sparse mesh along the graph (`sparse_links`): one hop per message, no
+# router on the path (BENCHMARKS.md, "Decisions").
 MESH_LIMIT = 16
 PLACEMENTS = ("auto", "split", "spread", "none")
 # Under split with at most this many agents per lockstep CPU, the agents' stage publishers
 # are express (each put written to the socket by the lockstep thread itself, no hand-over
-# to Zenoh's tx thread on the other CPUs). Measured on 2 cores: paper case 1 (4 agents,
-# 1 lockstep CPU) 1.85-1.97e4 agent-stages/s express vs 1.51-1.84e4 batched, recorded end
-# to end 14.3-14.6 s vs 15.7-15.9 s; at 16 agents (lockstep CPU busy) and at 64 batched
-# was as fast or faster.
+# to Zenoh's tx thread on the other CPUs); with more, batched is as fast or faster
+# (BENCHMARKS.md, "Decisions").
 EXPRESS_AGENTS_PER_CPU = 4
 EXPRESS_ENV = "AGENTD_EXPRESS_STAGES"
 CPU_ENV = "AGENTD_CPU"             # spread: the CPU a child pins itself to
@@ -55,9 +49,7 @@ SPLIT_ENV = "AGENTD_CPU_SPLIT"     # split: "<other CPUs>/<lockstep CPUs>", e.g.
 PIN_ENV = "AGENTD_PIN_CPUS"
 # Zenoh's runtime threads in every child (ZENOH_RUNTIME, unless the user sets it): Zenoh's
 # acceptor and network tasks run on its two rx workers instead of a thread each, 4 Zenoh
-# threads per process instead of 6. Measured on 2 cores (BENCHMARKS.md, ninth pass), the
-# floor at N = 4 under split, five alternating runs each: 2.3-2.9e4 agent-stages/s with
-# 63-68 us of CPU per agent-stage, against 2.0-2.2e4 and 71-85 us with Zenoh's own.
+# threads per process instead of 6 (faster on the floor: BENCHMARKS.md, "Decisions").
 # Nothing that can block runs on those workers: every handler is a ring channel, and the
 # puts that may wait (towards a stopped peer) are made by agentd's own threads.
 RUNTIME_ENV = "ZENOH_RUNTIME"
