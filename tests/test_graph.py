@@ -7,12 +7,12 @@ from agentd.core.graph import (
     Edge,
     Graph,
     adjacency,
-    consensus_point,
     is_strongly_connected,
     laplacian,
     omega,
     unreachable_pairs,
 )
+from agentd.core.laws.psillakis import consensus_point
 from agentd.formats.topology import load
 
 from conftest import FIRST, SECOND
@@ -68,4 +68,4 @@ def test_consensus_point_weights_xbar_by_omega():
     w = omega(cycle)
     # a_ab = 1, a_ba = 3: L = [[1, -1], [-3, 3]], omega L = 0 gives omega = [3/4, 1/4].
     assert np.allclose(w, [0.75, 0.25], atol=1e-15)
-    assert consensus_point(cycle, [1.0, 5.0], [0.1, 0.1]) == pytest.approx(2.0, abs=1e-14)
+    assert consensus_point(w, [1.0, 5.0], [0.1, 0.1]) == pytest.approx(2.0, abs=1e-14)

@@ -108,16 +108,3 @@ def omega(graph: Graph) -> np.ndarray:
     rhs[-1] = 1.0
     w, *_ = np.linalg.lstsq(system, rhs, rcond=None)
     return w
-
-
-def consensus_point(graph: Graph, xbar: Sequence[float], rho: Sequence[float]) -> float:
-    """Predicted limit of every x_i (Lemma 1, Theorems 1-2).
-
-    With a common rho this is omega^T xbar. With per-agent rho_i the same argument gives
-    x = xbar + z - R w, omega^T w_dot = omega^T L x = 0 and w(0) = 0, so at consensus (z -> 0)
-    omega^T R^{-1} (xbar - c 1) = 0: c = sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i).
-    """
-    import numpy as np
-    w = omega(graph)
-    xb, r = np.asarray(xbar, dtype=float), np.asarray(rho, dtype=float)
-    return float(np.sum(w * xb / r) / np.sum(w / r))

@@ -203,10 +203,13 @@ loop reports a non-finite state)."""
 
 
 def numpy_ops() -> _Ops:
-    """Arrays over many agents (agentd.core.vectorised); `regressor` takes the regressor's
-    numpy form."""
+    """Arrays over many agents (agentd.core.vectorised, which evaluates the regressors
+    itself, grouped by expression: `regressor` is not available here)."""
     import numpy as np
-    return _Ops(np, lambda phi, values: phi.numpy(values))
+
+    def regressor(phi: Callable, values: Sequence[Any]) -> list:
+        raise TypeError("the vectorised solver evaluates regressors itself")
+    return _Ops(np, regressor)
 
 
 # -- parameter validation ---------------------------------------------------------------------

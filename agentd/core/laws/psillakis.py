@@ -71,6 +71,16 @@ def second_order_law(w: Any, theta_hat: Sequence, zeta: Any, x: Any, v: Any, xi:
     return [xi, *d_theta, d_zeta], (z, s, n_zeta, u)
 
 
+def consensus_point(omega: Sequence[float], xbar: Sequence[float],
+                    rho: Sequence[float]) -> float:
+    """The predicted limit of every x_i (Lemma 1, Theorems 1-2): omega^T xbar with a common
+    rho. With per-agent rho_i the same argument gives x = xbar + z - R w, omega^T w' =
+    omega^T L x = 0 and w(0) = 0, so at consensus (z -> 0) omega^T R^{-1} (xbar - c 1) = 0:
+    c = sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i)."""
+    num = sum(w * x / r for w, x, r in zip(omega, xbar, rho, strict=True))
+    return num / sum(w / r for w, r in zip(omega, rho, strict=True))
+
+
 class Psillakis(Law):
     params = (
         Param("rho", positive=True, gain=True, doc="PI transformation gain, eq. (9)"),
@@ -157,13 +167,9 @@ class Psillakis(Law):
     @classmethod
     def predicted(cls, laws: Sequence[Law], omega: Sequence[float],
                   outputs0: Sequence[Sequence[float]], t: float) -> list[float] | None:
-        """Lemma 1, Theorems 1-2: x_i -> the rho-weighted point (omega^T xbar with a
-        common rho), v_i -> 0. With per-agent rho_i: x = xbar + z - R w, omega^T w' =
-        omega^T L x = 0 and w(0) = 0, so at consensus (z -> 0) omega^T R^{-1}(xbar - c 1)
-        = 0: c = sum(omega_i xbar_i / rho_i) / sum(omega_i / rho_i)."""
-        num = sum(w * law.xbar / law.gains.rho for w, law in zip(omega, laws, strict=True))
-        den = sum(w / law.gains.rho for w, law in zip(omega, laws, strict=True))
-        point = num / den
+        """Lemma 1, Theorems 1-2: x_i -> consensus_point, v_i -> 0."""
+        point = consensus_point(omega, [law.xbar for law in laws],
+                                [law.gains.rho for law in laws])
         return [point] if laws[0].interface.order == 1 else [point, 0.0]
 
     @staticmethod
