@@ -89,6 +89,35 @@ def stage_record(ver: int = 3, stage: int = 0, step: int = 0, x: float = 0.0, v:
     return struct.pack("<BBqdd", ver, stage, step, x, v) + sender
 
 
+def in_process(*args: object) -> subprocess.CompletedProcess:
+    """The command line run in this process (`cli.main`), for what ends before any process
+    or Zenoh session would start (a refusal, `check`, `simulate`): the exit code and what it
+    printed, as `agentd(...)` gives them, without an interpreter start. Starting a process
+    or opening a session from here fails the test (it belongs in the process tier)."""
+    import contextlib
+    import io
+
+    import zenoh
+
+    from agentd.runtime import cli
+
+    def refuse(*_args, **_kw):
+        raise AssertionError(f"in_process({', '.join(map(str, args))}) started a process "
+                             "or a Zenoh session: run it with agentd(...)")
+
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err), \
+            pytest.MonkeyPatch.context() as patch:
+        patch.setattr(subprocess, "Popen", refuse)
+        patch.setattr(zenoh, "open", refuse)
+        try:
+            code = cli.main([str(a) for a in args])
+        except SystemExit as exc:                  # argparse: a bad option, exit 2
+            code = exc.code if isinstance(exc.code, int) else 2
+    return subprocess.CompletedProcess(["agentd", *map(str, args)], int(code),
+                                       out.getvalue(), err.getvalue())
+
+
 def agentd(*args: str, timeout: float = 600, **kw) -> subprocess.CompletedProcess:
     """Run the real command line, as a user would."""
     env = {**os.environ, "PYTHONUNBUFFERED": "1", **kw.pop("env", {})}

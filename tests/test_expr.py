@@ -174,10 +174,10 @@ def test_texts_python_warns_about_give_no_warning(text):
 
 
 def test_a_topology_with_such_a_text_gets_one_error_line(write_topology, tmp_path):
-    from conftest import FIRST, agentd, shipped
+    from conftest import FIRST, in_process, shipped
     doc = shipped(FIRST)
     doc["agents"][2]["plant"]["phi"] = ["0.5*x**2 + 1if x else 2"]
-    done = agentd("check", write_topology(doc))
+    done = in_process("check", write_topology(doc))
     assert done.returncode == 2
     assert done.stderr.splitlines() == [line for line in done.stderr.splitlines()
                                         if line.startswith("error: ")], done.stderr

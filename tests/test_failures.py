@@ -21,6 +21,7 @@ import zenoh
 from agentd.core.reference import simulate
 from agentd.formats import rrd, wire
 from agentd.formats.topology import load, to_toml, with_overrides
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
@@ -129,37 +130,53 @@ def test_a_flood_at_an_agents_key_neither_wedges_nor_changes_the_run(tmp_path):
         assert data["status"] == "failed" and data["reasons"], data
 
 
-@pytest.mark.slow
 def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_path):
-    """Paper case 1 to t = 100 s (consensus is reached by then), paced to last 12 s or
-    more on any machine; the observer is stopped for 20 s (twice the lease) 3 s after it
-    starts, mid-run, then continued: it reconnects, asks for every batch it lacks, and the
-    run exits 0. (The full 200 s unpaced took 97 s on a slow VM; a fast machine could finish
-    before the pause.)"""
-    topo = with_overrides(load(FIRST), t_end=100.0)
+    """Paper case 1 to t = 40 s with every Zenoh lease at 2 s (`--test-lease`): the observer
+    stops itself once it has recorded step 1000 (`--test-signal`, so mid-run on any
+    machine) and is continued after twice the lease, when every link of it has been
+    dropped: it reconnects, asks for every batch it lacks, and the recording is complete
+    and equals the reference."""
+    topo = with_overrides(load(FIRST), t_end=40.0)
     rec = tmp_path / "paused.rrd"
     out = tmp_path / "r.json"
+    lease = 2.0
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
-                             "--t-end", "100", "--pace", repr(100 / 12),
+                             "--t-end", "40", "--test-lease", str(lease),
+                             "--test-signal", "observer@1000=STOP",
                              "--record", str(rec), "--json", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    observer = None
-    deadline = time.monotonic() + 30
-    while observer is None and time.monotonic() < deadline:
-        observer = next(iter(children_with(proc.pid, "observer")), None)
-        time.sleep(0.05)
-    assert observer, "no observer process"
-    time.sleep(3.0)
-    os.kill(observer, signal.SIGSTOP)
-    time.sleep(20.0)
-    os.kill(observer, signal.SIGCONT)
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 0, err
+    try:
+        observer, deadline = None, time.monotonic() + 60
+        while observer is None and time.monotonic() < deadline and proc.poll() is None:
+            observer = next((p for p in stopped_children(proc.pid) if "\0observer\0" in
+                             Path(f"/proc/{p}/cmdline").read_text()), None)
+            time.sleep(0.02)
+        assert observer, "the observer did not stop itself"
+        time.sleep(2 * lease)
+        os.kill(observer, signal.SIGCONT)
+        _, err = proc.communicate(timeout=300)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == ExitCode.NOT_REACHED, err      # t = 40: not yet at consensus
     data = json.loads(out.read_text())
-    assert data["status"] == "reached"
     assert data["observer"]["missing_batches"] == {}, data["observer"]
     assert data["observer"]["requests"] > 0                   # it did have to ask again
     assert_equals_reference(data, topo, rec)
+
+
+def stopped_children(parent: int) -> list[int]:
+    """The children of `parent` in the stopped state (T)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+        except OSError:
+            continue
+        if stat[0] == "T" and int(stat[1]) == parent:
+            found.append(int(pid))
+    return found
 
 
 @pytest.mark.slow

@@ -17,7 +17,7 @@ from agentd.core.reference import simulate
 from agentd.formats import recording, rrd
 from agentd.formats.topology import load, with_overrides
 
-from conftest import FIRST, ROOT, SECOND, agentd
+from conftest import FIRST, ROOT, SECOND, agentd, in_process
 
 matplotlib = pytest.importorskip("matplotlib")   # the .[plot] extra; .[test] installs it
 
@@ -186,7 +186,7 @@ def test_export_round_trips_every_sample_bit_for_bit(recorded, fmt, tmp_path):
 def test_export_and_plot_refuse_what_is_not_a_recording(tmp_path):
     for args in (["export", tmp_path / "none.rrd", "--format", "csv", "-o", tmp_path / "x"],
                  ["plot", tmp_path / "none.rrd"]):
-        done = agentd(*args, timeout=60)
+        done = in_process(*args)
         assert done.returncode == 2 and "no such recording" in done.stderr
         assert "Traceback" not in done.stderr
 

@@ -174,19 +174,29 @@ def test_random_bit_flips_are_refused_or_read_exactly(tmp_path, recording):
     reads every number exactly as recorded (a flip in a series' colour); never a
     different value, a missing series or a missing batch."""
     import random
+    from concurrent.futures import ThreadPoolExecutor
     good_bytes = recording.read_bytes()
     good = rrd.read(str(recording))
     rng = random.Random(30)
     outcomes = {"refused": 0, "exact": 0}
+    paths = []
     for k in range(40):
         data = bytearray(good_bytes)
         data[rng.randrange(len(data))] ^= 1 << rng.randrange(8)
-        path = tmp_path / f"flip{k}.rrd"
-        path.write_bytes(bytes(data))
+        paths.append(tmp_path / f"flip{k}.rrd")
+        paths[-1].write_bytes(bytes(data))
+
+    def read_as_plot_and_export_do(path):      # each in a child process: read_isolated
         try:
-            read = rrd.checked(str(path), rrd.read_isolated(str(path)))   # as plot, export
+            return rrd.checked(str(path), rrd.read_isolated(str(path)))
         except rrd.RecordingError as exc:
-            assert str(path) in str(exc) and "\n" not in str(exc)
+            return exc
+
+    with ThreadPoolExecutor(max_workers=max(2, os.cpu_count() or 2)) as pool:
+        reads = list(pool.map(read_as_plot_and_export_do, paths))
+    for k, (path, read) in enumerate(zip(paths, reads, strict=True)):
+        if isinstance(read, rrd.RecordingError):
+            assert str(path) in str(read) and "\n" not in str(read)
             outcomes["refused"] += 1
             continue
         assert read.run == good.run and read.series.keys() == good.series.keys(), k

@@ -17,7 +17,7 @@ from agentd.formats.topology import to_toml
 from agentd.runtime import cli
 from agentd.runtime.launcher import MAX_LINE, lines
 
-from conftest import FIRST, SECOND, agentd, shipped
+from conftest import FIRST, SECOND, agentd, in_process, shipped
 
 BASE = shipped(FIRST)
 
@@ -129,7 +129,7 @@ def test_check_summarises_a_large_graph(capsys, tmp_path):
     (["--agents", "1,1", "--run-id", "x"], "'1' given more than once"),
 ])
 def test_bad_launch_options(args, needle):
-    result = agentd("launch", FIRST, *args, timeout=60)
+    result = in_process("launch", FIRST, *args)
     assert result.returncode == 2, result.stderr
     assert needle in result.stderr and "Traceback" not in result.stderr
 
@@ -166,7 +166,7 @@ def test_output_paths_are_checked_before_anything_starts(tmp_path):
         (["--record", "/proc/agentd.rrd"], "cannot create files in /proc"),  # even as root
     ]
     for args, needle in cases:
-        result = agentd("launch", topo, "--t-end", "0.1", *args, timeout=60)
+        result = in_process("launch", topo, "--t-end", "0.1", *args)
         assert result.returncode == 2, (args, result.stderr)
         assert needle in result.stderr and "Traceback" not in result.stderr, result.stderr
     assert existing.read_bytes() == b"keep me" and topo.read_bytes() == FIRST.read_bytes()

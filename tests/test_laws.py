@@ -19,7 +19,7 @@ from agentd.core import reference
 from agentd.formats import rrd
 from agentd.formats.topology import TopologyError, load, parse, to_toml, with_overrides
 
-from conftest import FIRST, ROOT, SECOND, agentd, launch, shipped
+from conftest import FIRST, ROOT, SECOND, agentd, in_process, launch, shipped
 
 LINEAR = ROOT / "topologies" / "linear-consensus.toml"
 PLANAR = ROOT / "topologies" / "rendezvous-2d.toml"
@@ -58,7 +58,7 @@ def test_psillakis_with_expcos_reaches_8_3_or_stops_non_finite(path, write_topol
 
 
 def test_an_unknown_nussbaum_function_is_named(write_topology):
-    done = agentd("check", write_topology(with_nussbaum(FIRST, "k3cos")))
+    done = in_process("check", write_topology(with_nussbaum(FIRST, "k3cos")))
     assert done.returncode == 2
     assert "controller.nussbaum: must be one of 'k2cos', 'k2sin', 'expcos'" in done.stderr
 
@@ -74,13 +74,13 @@ def test_linear_consensus_reaches_omega_x0_to_1e_9():
 def test_laws_are_refused_on_plants_they_cannot_act_on(write_topology):
     data = shipped(FIRST)
     data["agents"][0]["controller"] = {"law": "linear-consensus", "xbar": 1.0}
-    done = agentd("check", write_topology(data))      # psillakis's fields are not its own
+    done = in_process("check", write_topology(data))      # psillakis's fields are not its own
     assert done.returncode == 2
     assert "agents[0] (id '1'): controller.xbar: unknown field" in done.stderr
     data = shipped(LINEAR)
     data["agents"][1]["plant"]["order"] = 2
     data["agents"][1]["v0"] = 0.0
-    done = agentd("check", write_topology(data))
+    done = in_process("check", write_topology(data))
     assert done.returncode == 2, done.stderr
     assert "linear-consensus needs as many inputs as outputs" in done.stderr
 
@@ -89,7 +89,7 @@ def test_an_unknown_law_or_plant_is_one_line_with_the_installed_names(write_topo
     data = shipped(LINEAR)
     data["agents"][2]["controller"]["law"] = "nope"
     data["agents"][3]["plant"]["model"] = "nada"
-    done = agentd("check", write_topology(data))
+    done = in_process("check", write_topology(data))
     assert done.returncode == 2
     lines = done.stderr.strip().splitlines()
     assert any("agents[2] (id '3'): controller.law: unknown law 'nope' (installed: "
@@ -107,7 +107,7 @@ def test_a_vector_x0_must_match_the_plants_dim(write_topology):
 
 
 def test_the_vectorised_solver_refuses_another_law_clearly():
-    done = agentd("simulate", LINEAR, "--solver", "vectorised")
+    done = in_process("simulate", LINEAR, "--solver", "vectorised")
     assert done.returncode == 2 and "Traceback" not in done.stderr
     assert "the vectorised solver runs law psillakis on plant nonlinear only" in done.stderr
 

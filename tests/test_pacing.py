@@ -9,7 +9,7 @@ from agentd.core.reference import simulate
 from agentd.formats.topology import load, with_overrides
 from agentd.runtime.pacing import LATE_S, Pacer
 
-from conftest import FIRST, agentd, launch
+from conftest import FIRST, in_process, launch
 
 
 class FakeClock:
@@ -70,16 +70,16 @@ def test_a_paced_run_takes_its_schedule_and_equals_the_unpaced_mathematics(tmp_p
 
 
 def test_a_pace_or_a_stall_timeout_that_cannot_work_is_refused_before_anything_starts():
-    result = agentd("launch", FIRST, "--pace", "0.0005")
+    result = in_process("launch", FIRST, "--pace", "0.0005")
     assert result.returncode == 2
     assert result.stderr.strip().splitlines() == [
         f"error: {FIRST}: --pace: one step (dt = 0.01 s) would take 20 s of wall time, more "
         "than 10 s (a third of the stall timeout, 30 s)"]
-    shorter = agentd("launch", FIRST, "--pace", "0.002", "--stall-timeout", "6")
+    shorter = in_process("launch", FIRST, "--pace", "0.002", "--stall-timeout", "6")
     assert shorter.returncode == 2
     assert shorter.stderr.strip().splitlines() == [
         f"error: {FIRST}: --pace: one step (dt = 0.01 s) would take 5 s of wall time, more "
         "than 2 s (a third of the stall timeout, 6 s)"]
-    too_short = agentd("launch", FIRST, "--stall-timeout", "0.5")
+    too_short = in_process("launch", FIRST, "--stall-timeout", "0.5")
     assert too_short.returncode == 2
     assert "--stall-timeout: must be in [1, 86400] s, got 0.5" in too_short.stderr

@@ -7,6 +7,7 @@ test_restart.py), so this pins distributed runs too."""
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import json
 from pathlib import Path
@@ -15,11 +16,18 @@ import numpy as np
 import pytest
 
 from agentd.core.reference import simulate
+from agentd.core.summary import summarize
 from agentd.formats.topology import load, with_overrides
 
 from conftest import FIRST, SECOND
 
 PINNED = json.loads((Path(__file__).parent / "data" / "reference_series.json").read_text())
+
+
+@functools.cache
+def solved(path: Path, coupling: str):
+    topo = with_overrides(load(path), coupling=coupling)
+    return topo, simulate(topo)
 
 
 def sha(values) -> str:
@@ -30,7 +38,7 @@ def sha(values) -> str:
 @pytest.mark.parametrize("case, path", [("case1", FIRST), ("case2", SECOND)])
 @pytest.mark.parametrize("coupling", ["exact", "hold"])
 def test_every_series_equals_the_pinned_floats(case, path, coupling):
-    traj = simulate(with_overrides(load(path), coupling=coupling))
+    _, traj = solved(path, coupling)
     got = {}
     for agent, log in traj.samples.items():
         cols = log.columns
@@ -47,3 +55,15 @@ def test_every_series_equals_the_pinned_floats(case, path, coupling):
     pinned = PINNED[f"{case}-{coupling}"]
     assert got.keys() == pinned.keys()
     assert [k for k in pinned if got[k] != pinned[k]] == []
+
+
+@pytest.mark.parametrize("path", [FIRST, SECOND], ids=["case1", "case2"])
+def test_paper_case_reaches_the_predicted_consensus_point(path):
+    """At the file's full t_end: the paper's point 8/3, within the tolerance (a launched run
+    equals this solver bit for bit: test_runtime, test_restart)."""
+    topo, traj = solved(path, "exact")
+    summary = summarize(topo, {a.id: a.output_of(traj.final_state[a.id]) for a in topo.agents})
+    assert summary["predicted"] == pytest.approx(8 / 3, abs=1e-15)
+    assert summary["reached"] and summary["error"] <= 1e-3
+    for a in topo.agents:
+        assert abs(traj.final_state[a.id][0] - 8 / 3) <= 1e-3

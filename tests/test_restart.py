@@ -20,6 +20,7 @@ from agentd.core.reference import simulate
 from agentd.formats import checkpoint, rrd
 from agentd.formats.recording import signal_paths
 from agentd.formats.topology import load, to_toml, with_overrides
+from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.placement import MESH_LIMIT
 
 from conftest import FIRST, SECOND, processes
@@ -67,47 +68,29 @@ def pids_of(run_id: str, role: str) -> list[int]:
             and "\0launch\0" not in Path(f"/proc/{p}/cmdline").read_text()]
 
 
-PACED_S = 12.0     # a faulty run's schedule (wall-clock seconds) at the least
-
-
 def faulty_run(path: Path, tmp_path: Path, *args: str, t_end: float
                ) -> tuple[int, str, dict]:
-    """Launch with --restart on-failure; at 1/12, 2/12, 3/12 and 4/12 of the steps kill -9
-    three agents and the observer, at 5/12 SIGSTOP an agent (the launcher kills and restarts it
-    after 5 s of silence, before the 10 s Zenoh lease would have dropped it).
-
-    The run is paced to last PACED_S or more on any machine: the launcher's progress line
-    is up to 1.5 s old, so unpaced on a fast machine the last fault came after the run had
-    ended (seen in CI: the progress line said 95 % when the stopped agent had already
-    finished). Paced, the last fault comes with 7 s of schedule left."""
+    """Launch with --restart on-failure; at 1/12, 2/12, 3/12 and 4/12 of the steps three
+    agents and the observer kill -9 themselves, at 5/12 an agent stops itself (SIGSTOP; the
+    launcher kills and restarts it after 3 s of silence, `--test-hang-after`, 5 s by
+    default, before the 10 s Zenoh lease would have dropped it). The faults are the
+    processes' own (`--test-signal`), so they land at these steps on any machine, however
+    fast the run; a restarted process does not repeat its fault."""
     run_id = f"restart-{os.getpid()}-{len(args)}"
     topo = with_overrides(load(path), t_end=t_end)
     n = topo.settings.n_steps
-    plan = [n * k // 12 for k in range(1, 6)]
-    victims = [("agent", "1"), ("agent", "3"), ("observer", ""), ("agent", "2"),
-               ("stop", "4")]
-    args = (*args, "--pace", repr(t_end / PACED_S))
+    victims = [("1", "KILL"), ("3", "KILL"), ("observer", "KILL"), ("2", "KILL"),
+               ("4", "STOP")]
+    for k, (who, sig) in enumerate(victims, start=1):
+        args = (*args, "--test-signal", f"{who}@{n * k // 12}={sig}")
     out = tmp_path / "r.json"
-    proc = subprocess.Popen(
+    proc = subprocess.run(
         [sys.executable, "-m", "agentd", "launch", str(path), "--restart", "on-failure",
          "--record", str(tmp_path / "r.rrd"), "--json", str(out), "--run-id", run_id,
-         "--run-dir", str(tmp_path / "run"), "--t-end", str(t_end), *args],
-        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    log = []
-    deadline = time.monotonic() + 400
-    for line in proc.stderr:
-        log.append(line)
-        if plan and line.startswith("step ") and int(line.split()[1].split("/")[0]) >= plan[0]:
-            plan.pop(0)
-            kind, who = victims.pop(0)
-            role = "observer" if kind == "observer" else f"--id\0{who}\0"
-            targets = pids_of(run_id, role)
-            assert targets, (kind, who, "".join(log[-20:]))
-            os.kill(targets[0], signal.SIGSTOP if kind == "stop" else signal.SIGKILL)
-        assert time.monotonic() < deadline, "".join(log[-30:])
-    proc.wait(timeout=60)
-    assert not plan, f"faults not all applied: {plan}\n" + "".join(log[-30:])
-    return proc.returncode, "".join(log), json.loads(out.read_text())
+         "--run-dir", str(tmp_path / "run"), "--t-end", str(t_end), "--test-hang-after", "3",
+         *args],
+        capture_output=True, text=True, timeout=400)
+    return proc.returncode, proc.stderr, json.loads(out.read_text())
 
 
 def assert_bit_identical(topo, data: dict, rec: Path) -> None:
@@ -131,18 +114,17 @@ def assert_bit_identical(topo, data: dict, rec: Path) -> None:
 @pytest.mark.process
 @pytest.mark.slow
 @pytest.mark.parametrize(("path", "args", "t_end"),
-                         [(FIRST, (), 100.0), (SECOND, ("--coupling", "hold"), 150.0)],
+                         [(FIRST, (), 40.0), (SECOND, ("--coupling", "hold"), 40.0)],
                          ids=["case1-exact", "case2-hold"])
 def test_a_run_survives_kills_and_a_stop_and_ends_bit_identical(path, args, t_end, tmp_path):
-    """Case 1 over 100 s (consensus within 1e-3 from t = 92.6 s on), case 2 over 150 s:
-    long enough for five faults and short enough for the suite's budget."""
+    """Both paper cases to t = 40 (4000 steps; not yet at consensus, which the reference
+    solver reaches at the full t_end: test_reference_hashes): five faults, every one
+    survived, and every recorded float is the reference's."""
     code, log, data = faulty_run(path, tmp_path, *args, t_end=t_end)
-    # hold moves the consensus point by 1.8e-3, beyond the 1e-3 tolerance (README, hold)
-    reached = not args
-    assert code == (0 if reached else 1), log
+    assert code == ExitCode.NOT_REACHED, log
     assert log.count("restarting it") == 5, log
     assert "silent for" in log and "Traceback" not in log
-    assert data["status"] == ("reached" if reached else "not-reached")
+    assert data["status"] == "not-reached"
     topo = with_overrides(load(path), t_end=t_end)
     if args:
         topo = with_overrides(topo, coupling="hold")
@@ -194,7 +176,7 @@ def test_a_resumed_agent_takes_the_whole_gap_from_the_windows_under_hold_couplin
         assert time.monotonic() < deadline and proc.poll() is None, "no checkpoint at 3000"
         time.sleep(0.02)
     time.sleep(0.25)
-    os.kill(pids_of(run_id, "--id\x002\x00")[0], signal.SIGKILL)
+    os.kill(pids_of(run_id, "\x00agent\x002\x00")[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=120)
     assert proc.returncode == 1, err                      # 60 s: consensus not reached yet
     assert "agent 2 was killed by signal 9; restarting it" in err
@@ -223,7 +205,7 @@ def test_a_neighbour_that_stops_sending_fails_the_run_after_the_stall_timeout(tm
     for line in proc.stderr:
         if line.startswith("step ") and not line.startswith("step 0/"):
             break
-    victim = pids_of(run_id, "--id\x003\x00")[0]
+    victim = pids_of(run_id, "\x00agent\x003\x00")[0]
     os.kill(victim, signal.SIGSTOP)
     stopped, log, waited = time.monotonic(), [], 0.0
     for line in proc.stderr:
@@ -256,16 +238,18 @@ def test_max_restarts_ends_the_run_with_a_clear_message(tmp_path):
     for line in proc.stderr:
         if line.startswith("step ") and not line.startswith("step 0/"):
             break
-    os.kill(pids_of(run_id, "--id\x002\x00")[0], signal.SIGKILL)
+    os.kill(pids_of(run_id, "\x00agent\x002\x00")[0], signal.SIGKILL)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 3
     assert "agent 2 was killed by signal 9 after 0 restarts (max_restarts)" in err
 
 
 def test_a_child_is_hung_after_5_s_of_silence_but_has_the_start_timeout_to_say_its_first_line():
+    from agentd.runtime.child import ChildSpec
     from agentd.runtime.launcher import HUNG_AFTER_S, Child
 
-    child = Child("observer", proc=None, heard=100.0)  # type: ignore[arg-type]  # no process
+    spec = ChildSpec("observer", "t.toml", "r", out="r.rrd")
+    child = Child("observer", None, spec, 0, heard=100.0)  # type: ignore[arg-type]  # no process
     assert not child.hung(100.0 + 2 * HUNG_AFTER_S, start_grace=30.0)   # still starting
     assert child.hung(100.0 + 30.5, start_grace=30.0)                  # never started
     child.spoke = True

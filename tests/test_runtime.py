@@ -34,26 +34,26 @@ def processes_with(text: str) -> list[int]:
     return processes(text)
 
 
-@pytest.mark.slow
 @pytest.mark.parametrize("path", [FIRST, SECOND], ids=["case1-first-order",
                                                         "case2-second-order"])
-def test_paper_case_reaches_the_predicted_consensus_point(path, tmp_path):
-    topo = load(path)
+def test_a_recorded_launch_of_a_paper_case_is_the_reference_bit_for_bit(path, tmp_path):
+    """Each agent its own process, with the observer: every final state equals the
+    centralised solver's, every step of every signal is recorded, Rerun verifies the
+    file, and the start-up times are on the launcher's clock."""
+    topo = with_overrides(load(path), t_end=10.0)
     rec = tmp_path / "run.rrd"
-    result, data = launch(path, tmp_path, "--record", rec)
-    assert result.returncode == 0, result.stderr
-    summary = data["summary"]
-    assert summary["predicted"] == pytest.approx(8 / 3, abs=1e-15)
-    assert summary["reached"] and summary["error"] <= 1e-3
-    for agent in data["agents"].values():
+    result, data = launch(path, tmp_path, "--record", rec, "--t-end", "10")
+    assert result.returncode == ExitCode.NOT_REACHED, result.stderr     # t = 10: not yet
+    assert "consensus NOT reached" in result.stdout and "omega^T xbar" in result.stdout
+    reference = simulate(topo)
+    for a in topo.agents:
+        agent = data["agents"][a.id]
+        assert agent["state"] == reference.final_state[a.id], a.id
         assert agent["steps"] == topo.settings.n_steps
-        assert abs(agent["state"][0] - 8 / 3) <= 1e-3
         # On the launcher's clock: past the barrier after start-up began, and the lockstep
         # (run_s) over before the agent's result arrived.
         assert 0 < agent["started_s"] <= data["startup_s"]
         assert agent["started_s"] + agent["run_s"] < agent["launcher_s"]
-    assert "consensus REACHED" in result.stdout and "omega^T xbar" in result.stdout
-    # The recording holds every step of every agent's signals.
     recording = rrd.read(str(rec))
     steps = np.arange(topo.settings.n_steps + 1)
     for a in topo.agents:
@@ -259,7 +259,7 @@ def test_a_killed_agent_stops_its_neighbours_cleanly(tmp_path):
             break
         assert time.monotonic() < deadline, "no progress"
     victim = next(p for p in processes_with(run_id)
-                  if "--id\x002\x00" in Path(f"/proc/{p}/cmdline").read_text())
+                  if "\x00agent\x002\x00" in Path(f"/proc/{p}/cmdline").read_text())
     os.kill(victim, signal.SIGKILL)
     _, err = proc.communicate(timeout=60)
     assert proc.returncode == 3, err

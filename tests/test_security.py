@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import json
 import os
+import shutil
 import stat
 import subprocess
 import sys
@@ -24,7 +25,7 @@ from agentd.runtime import keys
 from agentd.runtime.launcher import free_loopback_endpoint
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
-from conftest import FIRST, ROOT, agentd, shipped, two_hosts
+from conftest import FIRST, ROOT, agentd, in_process, shipped, two_hosts
 
 ROGUE = ROOT / "tests" / "rogue_host.py"
 TWO_HOSTS = two_hosts("tls/127.0.0.1:7447")
@@ -57,14 +58,14 @@ def test_keys_are_owner_only_and_verified(keydir):
 
 def test_keys_cli_and_refusals(tmp_path):
     d = tmp_path / "k"
-    assert agentd("keys", "init", str(d)).returncode == 0
-    again = agentd("keys", "init", str(d))
+    assert in_process("keys", "init", str(d)).returncode == 0
+    again = in_process("keys", "init", str(d))
     assert again.returncode == 2 and "exists (use --force" in again.stderr
-    assert agentd("keys", "issue", str(d), "--host", "alpha", "--address", "10.1.2.3"
+    assert in_process("keys", "issue", str(d), "--host", "alpha", "--address", "10.1.2.3"
                   ).returncode == 0
-    bad = agentd("keys", "issue", str(d), "--host", "../x")
+    bad = in_process("keys", "issue", str(d), "--host", "../x")
     assert bad.returncode == 2 and "not a host name" in bad.stderr
-    nothing = agentd("keys", "issue", str(tmp_path / "none"), "--host", "a")
+    nothing = in_process("keys", "issue", str(tmp_path / "none"), "--host", "a")
     assert nothing.returncode == 2 and "no CA here" in nothing.stderr
 
     os.chmod(d / "alpha.key", 0o644)
@@ -259,7 +260,9 @@ def test_a_secure_run_on_one_host_is_bit_identical(keydir, tmp_path):
     topo = with_overrides(load(FIRST), t_end=1.0)
     rec = tmp_path / "secure.rrd"
     out = tmp_path / "secure.json"
-    tmp = tmp_path / "tmp"
+    # A short $TMPDIR (the launcher falls back to /tmp where socket paths would be too
+    # long, and then would not look here).
+    tmp = Path(tempfile.mkdtemp(prefix="s", dir="/tmp"))
     gone = subprocess.Popen(["true"])             # a launcher pid that no longer exists
     gone.wait()
     stale = tmp / f"agentd-{gone.pid}-k1lled00"
@@ -271,6 +274,7 @@ def test_a_secure_run_on_one_host_is_bit_identical(keydir, tmp_path):
                     cwd=tmp_path, timeout=120, env={"TMPDIR": str(tmp)})
     assert result.returncode == 1, result.stderr          # 1 s: consensus not reached yet
     assert sorted(p.name for p in tmp.iterdir()) == [live.name]
+    shutil.rmtree(tmp)
     data = json.loads(out.read_text())
     reference = simulate(topo)
     for a in topo.agents:

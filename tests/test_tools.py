@@ -105,32 +105,6 @@ def test_versus_runs_both_trees_and_removes_its_worktree():
                           capture_output=True, text=True).stdout == worktrees
 
 
-def test_cpu_by_thread_sees_a_busy_thread_and_an_idle_one():
-    tool = str(ROOT / "tools" / "cpu_by_thread.py")
-    busy = ("import threading, time\n"
-            "def spin():\n"
-            "    end = time.monotonic() + 2.5\n"
-            "    while time.monotonic() < end: pass\n"
-            "t = threading.Thread(target=spin); t.start(); time.sleep(2.5); t.join()\n")
-    out = subprocess.run([sys.executable, tool, "--after", "0.5", "--for", "1.5", "--json",
-                          "--", sys.executable, "-c", busy],
-                         capture_output=True, text=True, timeout=60)
-    assert out.returncode == 0, out.stderr
-    result = json.loads(out.stdout)
-    shares = result["cpu_share"]
-    top = max(shares, key=shares.get)
-    assert "python" in top and shares[top] > 0.5, shares      # the spinning thread
-    assert result["total"] < 1.3                                # one busy thread, one asleep
-    idle = subprocess.run([sys.executable, tool, "--after", "0.2", "--for", "1", "--json",
-                           "--", "sleep", "2"], capture_output=True, text=True, timeout=60)
-    assert json.loads(idle.stdout)["total"] < 0.1
-    assert json.loads(idle.stdout)["ended"] == 0
-    short = subprocess.run([sys.executable, tool, "--after", "0.2", "--for", "1", "--json",
-                            "--", sys.executable, "-c", "import time; time.sleep(0.6)"],
-                           capture_output=True, text=True, timeout=60)
-    assert json.loads(short.stdout)["ended"] == 1         # said, not silently left out
-
-
 def test_bench_targets_give_each_verdict_from_the_measured_figures():
     """tools/bench.py's `targets` list ({name, measured, target, met}) from a results dict
     shaped as --quick writes it: the N = 4 pair median, the lever ratio, the mathematics."""

@@ -8,7 +8,7 @@ import pytest
 from agentd.formats.topology import TopologyError, load
 from agentd.runtime import cli
 
-from conftest import FIRST, SECOND, agentd, shipped
+from conftest import FIRST, SECOND, in_process, shipped
 
 BASE = shipped(FIRST)
 BASE2 = shipped(SECOND)
@@ -156,7 +156,7 @@ def test_controller_spec_carries_no_hidden_plant_parameters():
 ])
 def test_bad_command_line_exits_2_before_any_process_starts(args, expected):
     t0 = time.perf_counter()
-    result = agentd("launch", FIRST, *args, timeout=60)
+    result = in_process("launch", FIRST, *args)
     assert result.returncode == 2, result.stderr
     assert expected in result.stderr, result.stderr
     assert "[agent" not in result.stderr and "[observer" not in result.stderr
@@ -166,47 +166,7 @@ def test_bad_command_line_exits_2_before_any_process_starts(args, expected):
 
 def test_bad_topology_through_launch_exits_2(write_topology):
     path = write_topology(mutate(BASE, set_in(["agents", 2, "plant", "b"], 0)))
-    result = agentd("launch", path, "--record", path.with_suffix(".rrd"), timeout=60)
+    result = in_process("launch", path, "--record", path.with_suffix(".rrd"))
     assert result.returncode == 2
     assert "plant.b: must be nonzero" in result.stderr
     assert not path.with_suffix(".rrd").exists()
-
-
-def test_the_same_bytes_give_the_same_topology_without_parsing_again(tmp_path, monkeypatch):
-    """load() keeps the last file it validated (a zygote's children inherit it): the same
-    path, bytes and limits give the same frozen object without a parse; anything else is
-    parsed, and a bad file is refused every time."""
-    from agentd.formats import topology
-    path = tmp_path / "t.toml"
-    text = FIRST.read_text()
-    path.write_text(text)
-    first = load(path)
-    parses = []
-    real_parse = topology.parse
-    monkeypatch.setattr(topology, "parse", lambda *a: parses.append(a) or real_parse(*a))
-    assert load(path) is first and parses == []
-    assert load(path, topology.Limits(max_agents=10)) is not first and len(parses) == 1
-    path.write_text(text.replace("t_end = 200.0", "t_end = 20.0"))
-    changed = load(path)
-    assert changed.settings.t_end == 20.0 and len(parses) == 2
-    path.write_text(text.replace("t_end = 200.0", "t_end = -1.0"))
-    for _ in range(2):
-        with pytest.raises(TopologyError, match="t_end"):
-            load(path)
-    assert len(parses) == 4
-
-
-def test_preload_loads_what_the_child_will_and_says_nothing(tmp_path, capsys, monkeypatch):
-    """The zygote calls cli.preload(argv) before each fork: the child's load() of the same
-    file then takes the parsed topology; a bad command line or file stays silent there
-    (the child reports it)."""
-    from agentd.formats import topology
-    path = tmp_path / "t.toml"
-    path.write_text(FIRST.read_text())
-    cli.preload(["agent", str(path), "--id", "1", "--run-id", "r"])
-    monkeypatch.setattr(topology, "parse", lambda *a: pytest.fail("parsed again"))
-    assert load(path).agent("1").id == "1"
-    cli.preload(["agent", "--no-such-flag"])
-    cli.preload(["agent", "--help"])
-    cli.preload(["observer", str(tmp_path / "missing.toml"), "--out", str(tmp_path / "r.rrd")])
-    assert capsys.readouterr() == ("", "")

@@ -1,7 +1,8 @@
 """Children forked from the launcher's zygote (`launch --spawn fork`, the default) against
 children started with exec: the same processes as far as anyone can tell (the launcher's
-own children, `python -m agentd ROLE ...` command lines), the same results bit for bit,
-and a run that does not depend on the zygote once its children are started."""
+own children, `python -m agentd.runtime.child ROLE NAME SPEC` command lines), the same
+results bit for bit, and a run that does not depend on the zygote once its children are
+started."""
 
 from __future__ import annotations
 
@@ -12,12 +13,15 @@ import signal
 import subprocess
 import sys
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
 
 from agentd.core.reference import simulate
 from agentd.formats.topology import load, with_overrides
+from agentd.runtime.child import ChildSpec, decode
+from agentd.runtime.exit_codes import ExitCode
 
 from conftest import FIRST, launch, processes
 
@@ -43,7 +47,7 @@ def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_p
     run_id = f"zygote-{os.getpid()}"
     out = tmp_path / "result.json"
     proc = subprocess.Popen([sys.executable, "-m", "agentd", "launch", str(FIRST),
-                             "--t-end", "40", "--run-id", run_id, "--json", str(out),
+                             "--t-end", "10", "--run-id", run_id, "--json", str(out),
                              "--quiet"], stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                             text=True)
     try:
@@ -55,46 +59,54 @@ def test_forked_children_are_the_launchers_own_and_outlive_a_killed_zygote(tmp_p
         assert len(agents) == 4 and len(zygotes) == 1
         for pid in agents:                      # what ps shows: the child's own command
             argv = Path(f"/proc/{pid}/cmdline").read_bytes().rstrip(b"\0").split(b"\0")
-            assert argv[1:4] == [b"-m", b"agentd", b"agent"], argv
-            assert b"--id" in argv
+            assert argv[1:4] == [b"-m", b"agentd.runtime.child", b"agent"], argv
+            assert decode(argv[5].decode()).agent_id == argv[4].decode()
         os.kill(zygotes[0], signal.SIGKILL)     # the children do not depend on it
         _, err = proc.communicate(timeout=300)
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
-    assert proc.returncode == 1, err          # not yet at consensus at t = 40, as always
+    assert proc.returncode == 1, err          # not yet at consensus at t = 10, as always
     assert "Traceback" not in err
     data = json.loads(out.read_text())
-    reference = simulate(with_overrides(load(FIRST), t_end=40.0))
+    reference = simulate(with_overrides(load(FIRST), t_end=10.0))
     for a, final in reference.final_state.items():
         assert data["agents"][a]["state"] == final, a
 
 
-def test_the_zygote_forks_a_child_with_its_argv_env_and_pipes_and_says_when_it_is_gone(
-        monkeypatch):
+def test_the_zygote_forks_a_child_with_its_spec_env_and_pipes_and_says_when_it_is_gone(
+        monkeypatch, tmp_path):
     from agentd.runtime import zygote_client as zygote_module
     from agentd.runtime.zygote_client import Zygote
     monkeypatch.setattr(zygote_module, "SPAWN_TIMEOUT_S", 1.0)
+    # An agent alone: it runs (its own session on loopback) and gives up at its start
+    # barrier after 0.5 s, naming the neighbours it missed, on the pipes it was given.
+    alone = ChildSpec("agent", str(FIRST), f"zygote-alone-{os.getpid()}", agent_id="1",
+                      start_timeout=0.5)
+    missing = replace(alone, topology=str(tmp_path / "missing.toml"))
 
     async def scenario() -> None:
-        env = {**os.environ, "AGENTD_PARENT_PID": str(os.getpid())}
+        env = {**os.environ, "AGENTD_PARENT_PID": str(os.getpid()), "AGENTD_MARK": "zyg"}
         zygote = await Zygote.start(env)
         assert zygote is not None
         try:
-            child = await zygote.spawn(["check", str(FIRST)], env)
+            child = await zygote.spawn(alone, env)
+            environ = Path(f"/proc/{child.pid}/environ").read_bytes()
             out, err = await asyncio.gather(child.stdout.read(), child.stderr.read())
-            assert await child.wait() == 0 and child.returncode == 0, err
-            assert out.decode().startswith(f"{FIRST}: OK: psillakis-case-1"), out
-            bad = await zygote.spawn(["check", str(FIRST) + ".missing"], env)
+            assert await child.wait() == ExitCode.START_TIMEOUT, err
+            assert b"AGENTD_MARK=zyg" in environ
+            assert b"still missing: agent 2, agent 4" in err, err
+            assert b'"event"' in out, out                     # its JSON lines, on its pipe
+            bad = await zygote.spawn(missing, env)
             _, err = await asyncio.gather(bad.stdout.read(), bad.stderr.read())
-            assert await bad.wait() == 2 and b"error:" in err     # bad input: exit 2
+            assert await bad.wait() == 2 and b"missing.toml: file not found" in err
             os.kill(zygote._proc.pid, signal.SIGSTOP)       # a zygote that never answers
             with pytest.raises(OSError, match="no answer"):
-                await zygote.spawn(["check", str(FIRST)], env)
+                await zygote.spawn(alone, env)
             assert zygote._proc.returncode is not None      # killed, so it cannot fork late
             with pytest.raises(OSError):                     # and it is gone for good
-                await zygote.spawn(["check", str(FIRST)], env)
+                await zygote.spawn(alone, env)
         finally:
             await zygote.close()
 

@@ -1,9 +1,10 @@
 """N agent nodes exchanging stage values in memory: the centralised reference solver's
 transport, and a test bed that can reorder, delay, duplicate and lose messages.
 
-Lost messages are recovered the way the runtime recovers them: a node that cannot advance
-asks the sender's served window for the value it misses (`AgentNode.served`). All faults are
-drawn from a seeded random.Random, so a faulty run is reproducible.
+Lost messages are recovered the way the runtime recovers them (agentd.core.recovery, the
+same policy): a gap behind a later value, or a node that cannot advance while nothing is in
+flight, asks the sender's served window (`AgentNode.served`); here the answer is immediate.
+All faults are drawn from a seeded random.Random, so a faulty run is reproducible.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ import random
 from dataclasses import dataclass
 
 from agentd.core.node import AgentNode, StageValue
+from agentd.core.recovery import Recovery, Request, answer
 from agentd.core.schedule import tag_of
 
 
@@ -48,6 +50,7 @@ class MemoryNetwork:
         for i, node in nodes.items():
             for j in node.neighbours:
                 self.listeners[j].append(i)
+        self.recovery = {i: Recovery(node) for i, node in nodes.items()}
         self.in_flight: list[tuple[int, str, str, StageValue]] = []   # (due round, from, to)
         self.round = 0
         self.traffic = Traffic()
@@ -77,23 +80,31 @@ class MemoryNetwork:
         due = [m for m in self.in_flight if m[0] <= self.round]
         self.in_flight = [m for m in self.in_flight if m[0] > self.round]
         for _, sender, receiver, value in due:
-            self.nodes[receiver].deliver(sender, value)
-            self.traffic.delivered += 1
+            self._deliver(sender, receiver, value)
         return bool(due)
 
-    def _recover(self) -> bool:
-        """Every blocked node asks the neighbour it waits for (as the runtime's query)."""
-        got = False
-        for node in self.nodes.values():
-            j = node.missing()
-            if j is None:
-                continue
-            value = self.nodes[j].served(node.tag)
-            if value is not None and tag_of(value.step, value.stage) == node.tag:
-                node.deliver(j, value)
-                self.traffic.recovered += 1
-                got = True
+    def _deliver(self, sender: str, receiver: str, value: StageValue) -> None:
+        self.nodes[receiver].deliver(sender, value)
+        self.traffic.delivered += 1
+        request = self.recovery[receiver].after(sender, tag_of(value.step, value.stage))
+        if request is not None:
+            self._ask(receiver, request)
+
+    def _ask(self, receiver: str, request: Request) -> int:
+        """A window query, answered at once; how many values were new to the receiver."""
+        got = len(self.recovery[receiver].take(
+            request.sender, answer(self.nodes[request.sender], request)))
+        self.traffic.recovered += got
         return got
+
+    def _recover(self) -> bool:
+        """Nothing is in flight: every blocked node asks the neighbour it waits for."""
+        got = 0
+        for i, recovery in self.recovery.items():
+            request = recovery.stalled()
+            if request is not None:
+                got += self._ask(i, request)
+        return got > 0
 
     def run(self) -> None:
         """Drive every node to its end; Deadlock if no message or recovery can help."""

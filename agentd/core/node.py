@@ -240,6 +240,11 @@ class AgentNode:
         return value
 
     @property
+    def output_size(self) -> int:
+        """Components of the plant output this node exchanges."""
+        return self._value_size - 2
+
+    @property
     def step(self) -> int:
         return self.tag // STAGES
 

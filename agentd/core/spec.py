@@ -8,9 +8,11 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 from agentd.core.graph import Graph
+from agentd.core.impairments import NetworkModel
 from agentd.core.model import Law, Plant, Series, series_of
 
 COUPLINGS = ("exact", "hold")
+EXECUTIONS = ("lockstep", "realtime")
 RESTART_POLICIES = ("never", "on-failure")
 
 
@@ -55,10 +57,17 @@ class RunSettings:
     t_end: float
     tolerance: float
     coupling: str = "exact"
+    execution: str = "lockstep"     # or "realtime": sampled agents (agentd.core.sampled)
+    period_steps: int = 1           # realtime: the sampling period, in RK4 steps
 
     @property
     def n_steps(self) -> int:
         return round(self.t_end / self.dt)
+
+    @property
+    def period(self) -> float:
+        """The sampling period h of a realtime run [s]."""
+        return self.period_steps * self.dt
 
 
 @dataclass(frozen=True)
@@ -96,6 +105,7 @@ class Topology:
     hosts: tuple[HostSpec, ...] = ()   # empty: no [hosts] table (one host runs everything)
     effective: str = ""                # the file's data after overrides, as TOML
     deployment: Deployment = Deployment()
+    network: NetworkModel | None = None   # realtime: the links' delay, jitter and loss
 
     def host(self, name: str) -> HostSpec | None:
         return next((h for h in self.hosts if h.name == name), None)

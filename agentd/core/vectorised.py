@@ -40,7 +40,10 @@ class Unsupported(ValueError):
 
 def check(topo: Topology) -> None:
     """Unsupported unless every agent runs psillakis on the nonlinear plant with one
-    Nussbaum function."""
+    Nussbaum function, in lockstep execution."""
+    if topo.settings.execution != "lockstep":
+        raise Unsupported("the vectorised solver runs the lockstep only, not execution = "
+                          f"{topo.settings.execution!r} (use --solver reference)")
     others = sorted({f"{a.law_name.name} on {a.plant_name.name}" for a in topo.agents
                      if not (isinstance(a.law, Psillakis)
                              and isinstance(a.plant, NonlinearPlant))})

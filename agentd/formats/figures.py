@@ -236,7 +236,10 @@ def overview(runs: list[tuple[str, Recording]], plt=None):
     point = facts.get("predicted_outputs") or []
     fig.suptitle(" vs ".join(f"{rec.run['name']} ({label})" for label, rec in runs)
                  + f": {', '.join(facts.get('laws') or ['psillakis'])}, "
-                   f"{facts['coupling']} coupling, dt = {facts['dt']:g} s"
+                   + (f"sampled every {facts['period']:g} s"
+                      if facts.get("execution") == "realtime"
+                      else f"{facts['coupling']} coupling")
+                   + f", dt = {facts['dt']:g} s"
                  + (f", predicted $x^*$ = {point[0]:.6g}" if point else "")
                  + failed_note(runs))
     return fig

@@ -142,7 +142,9 @@ def run_facts(topo: Topology) -> dict:
     s = topo.settings
     predicted = topo.predicted_outputs()
     return {"name": topo.name, "order": s.order, "dt": s.dt, "t_end": s.t_end,
-            "coupling": s.coupling, "agents": list(topo.graph.ids),
+            "coupling": s.coupling, "execution": s.execution,
+            **({"period": s.period} if s.execution == "realtime" else {}),
+            "agents": list(topo.graph.ids),
             "outputs": list(topo.outputs),
             "predicted": math.nan if predicted is None else predicted[0],
             "omega": [float(w) for w in omega(topo.graph)],

@@ -21,9 +21,11 @@ import numpy as np
 from agentd.core.closed_loop import build_integrator
 from agentd.core.expr import ExpressionError, compile_expression, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
+from agentd.core.impairments import JITTERS, LOSS_MODELS, LinkModel, NetworkModel
 from agentd.core.model import MATH, validate
 from agentd.core.spec import (
     COUPLINGS,
+    EXECUTIONS,
     RESTART_POLICIES,
     AgentSpec,
     Deployment,
@@ -161,10 +163,6 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS, overrides: Sequence[
         raise TopologyError([f"{path}: cannot read: {exc.strerror}"]) from None
     if len(raw) > limits.max_file_bytes:
         raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
-    global _last_loaded
-    overrides = tuple(overrides)
-    if _last_loaded is not None and _last_loaded[:4] == (path, raw, limits, overrides):
-        return _last_loaded[4]
     try:
         text = raw.decode("utf-8")
     except UnicodeDecodeError as exc:
@@ -176,9 +174,7 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS, overrides: Sequence[
     except (RecursionError, MemoryError):
         raise TopologyError([f"{path}: not valid TOML: nested too deeply"]) from None
     apply_overrides(data, overrides, path)
-    topo = parse(data, path, limits)
-    _last_loaded = (path, raw, limits, overrides, topo)
-    return topo
+    return parse(data, path, limits)
 
 
 def apply_overrides(data: dict, overrides: Sequence[str], path: str = "<topology>") -> None:
@@ -244,22 +240,21 @@ def _entry(items: list, part: str, name: str) -> int | None:
     return None
 
 
-# The last file load() validated: (path, its bytes, limits, the Topology). The same bytes
-# give the same frozen Topology, so it is handed out again without parsing: a launcher's
-# zygote loads the file once and every child it forks inherits this (the parse is a large
-# part of a child's start-up at 64 agents). The file is read every time.
-_last_loaded: tuple[str, bytes, Limits, tuple[str, ...], Topology] | None = None
-
 
 def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS) -> Topology:
     c = _Checker(path)
     c.limits = limits
-    c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges", "hosts"},
-              "file")
+    c.unknown(data, {"name", "description", "run", "defaults", "agents", "edges", "hosts",
+                     "network"}, "file")
     run = c.table(data, "run", "file")
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
-                    "checkpoint_every", "restart", "max_restarts"}, "[run]", "run.")
+                    "checkpoint_every", "restart", "max_restarts", "execution", "period"},
+              "[run]", "run.")
     settings, deployment = _settings(c, run)
+    if "network" in data and settings is not None and settings.execution != "realtime":
+        c.fail("[network]", "network", 'impairments need execution = "realtime" (the lockstep '
+                                       "waits for every value: the network never enters its "
+                                       "dynamics)")
     order = settings.order if settings else None
     defaults = c.table(data, "defaults", "file", required=False)
 
@@ -304,12 +299,13 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
         c.fail("edges", "graph", f"not strongly connected (Assumption 2): no path {pairs}")
         raise TopologyError(c.problems)
     hosts = _hosts(c, data.get("hosts"), ids)
+    network = _network(c, data.get("network"), settings, graph)
     if c.problems:
         raise TopologyError(c.problems)
     orders = {a.plant.order for a in agents}
     settings = replace(settings, order=max(orders))
     topo = Topology(path, name, settings, tuple(agents), graph, hosts, to_toml(data),
-                    deployment)
+                    deployment, network)
     _check_initial_values(c, topo)
     _check_predicted_point(c, topo)
     if c.problems:
@@ -498,11 +494,111 @@ def _settings(c: _Checker, run: dict) -> tuple[RunSettings | None, Deployment]:
     most = run.get("max_restarts", Deployment.max_restarts)
     if isinstance(most, bool) or not isinstance(most, int) or not 0 <= most <= 1000:
         c.fail("[run]", "run.max_restarts", f"must be an integer in 0..1000, got {most!r}")
+    execution = run.get("execution", "lockstep")
+    if execution not in EXECUTIONS:
+        c.fail("[run]", "run.execution", f"must be one of {EXECUTIONS}, got {execution!r}")
+    period = c.number(run, "period", "[run]", positive=True, prefix="run.", default=dt or 1.0)
     if len(c.problems) > before:
         return None, Deployment()
-    settings = RunSettings(order or 1, dt, t_end, tol, coupling)
+    if execution != "realtime" and "period" in run:       # said, and the rest checked too
+        c.fail("[run]", "run.period", 'only with execution = "realtime"')
+        period = dt
+    period_steps = round(period / dt)
+    if period_steps < 1 or abs(period_steps * dt - period) > 1e-9 * max(1.0, period):
+        c.fail("[run]", "run.period", f"must be a whole number of steps dt={dt!r}, got "
+                                      f"{period!r}")
+        return None, Deployment()
+    settings = RunSettings(order or 1, dt, t_end, tol, coupling, execution, period_steps)
     deployment = Deployment(batch, every, restart, most)
-    return _check_grid(c, settings, deployment, "[run]"), deployment
+    settings = _check_grid(c, settings, deployment, "[run]")
+    if settings is not None and execution == "realtime" and settings.n_steps % period_steps:
+        c.fail("[run]", "run.t_end", f"must be a whole number of periods ({period!r} s), got "
+                                     f"{t_end!r}")
+        return None, deployment
+    return settings, deployment
+
+
+LINK_FIELDS = {"delay", "jitter", "jitter_distribution", "loss", "loss_model", "p_enter",
+               "p_leave", "burst_loss"}
+
+
+def _network(c: _Checker, raw: Any, s: RunSettings | None, graph: Graph
+             ) -> NetworkModel | None:
+    """[network]: the links' impairments of a realtime run (agentd.core.impairments): the
+    defaults, `seed`, and [[network.links]] entries (from, to, and any field to override)."""
+    if raw is None:
+        if s is not None and s.execution == "realtime":
+            return NetworkModel(LinkModel(delay=s.period))
+        return None
+    if not isinstance(raw, dict):
+        c.fail("file", "network", f"must be a table, got {type(raw).__name__}")
+        return None
+    if s is None or s.execution != "realtime":       # lockstep: refused in parse
+        return None
+    c.unknown(raw, LINK_FIELDS | {"seed", "links"}, "[network]", "network.")
+    seed = raw.get("seed", 0)
+    if isinstance(seed, bool) or not isinstance(seed, int) or not 0 <= seed < 2 ** 63:
+        c.fail("[network]", "network.seed", f"must be an integer in 0..2^63-1, got {seed!r}")
+    default = _link(c, raw, {}, s, "[network]", "network.")
+    links = []
+    raw_links = raw.get("links", [])
+    if not isinstance(raw_links, list):
+        c.fail("[network]", "network.links", "must be an array of tables [[network.links]]")
+        raw_links = []
+    edges = {(e.source, e.listener) for e in graph.edges}
+    for k, item in enumerate(raw_links):
+        where = f"network.links[{k}]"
+        if not isinstance(item, dict):
+            c.fail(where, "entry", "must be a table")
+            continue
+        c.unknown(item, LINK_FIELDS | {"from", "to"}, where)
+        pair = (str(item.get("from")), str(item.get("to")))
+        if pair not in edges:
+            c.fail(where, "from/to", f"no edge {pair[0]} -> {pair[1]} in [[edges]]")
+            continue
+        model = _link(c, item, raw, s, where, "")
+        if model is not None:
+            links.append((pair, model))
+    if default is None or c.problems:
+        return None
+    return NetworkModel(default, tuple(links), seed)
+
+
+def _link(c: _Checker, table: dict, base: dict, s: RunSettings, where: str, prefix: str
+          ) -> LinkModel | None:
+    """One link's model: `table`'s fields over `base`'s (the [network] defaults)."""
+    merged = {**{k: v for k, v in base.items() if k in LINK_FIELDS}, **table}
+    before = len(c.problems)
+    delay = c.number(merged, "delay", where, default=s.period, prefix=prefix)
+    jitter = c.number(merged, "jitter", where, default=0.0, prefix=prefix)
+    loss = c.number(merged, "loss", where, default=0.0, prefix=prefix)
+    p_enter = c.number(merged, "p_enter", where, default=0.0, prefix=prefix)
+    p_leave = c.number(merged, "p_leave", where, default=1.0, prefix=prefix)
+    burst = c.number(merged, "burst_loss", where, default=1.0, prefix=prefix)
+    kind = merged.get("jitter_distribution", "uniform")
+    model = merged.get("loss_model", "bernoulli")
+    if kind not in JITTERS:
+        c.fail(where, prefix + "jitter_distribution", f"must be one of {JITTERS}, got {kind!r}")
+    if model not in LOSS_MODELS:
+        c.fail(where, prefix + "loss_model", f"must be one of {LOSS_MODELS}, got {model!r}")
+    if len(c.problems) > before:
+        return None
+    if delay < s.period * (1 - 1e-9):
+        c.fail(where, prefix + "delay", f"must be at least one period ({s.period:g} s): a "
+                                        f"sample is used at the earliest one tick after it is "
+                                        f"taken, got {delay!r}")
+    if jitter < 0:
+        c.fail(where, prefix + "jitter", f"must be >= 0, got {jitter!r}")
+    if not 0 <= loss < 1:
+        c.fail(where, prefix + "loss", f"must be in [0, 1), got {loss!r}")
+    for name, value in (("p_enter", p_enter), ("p_leave", p_leave), ("burst_loss", burst)):
+        if not 0 <= value <= 1:
+            c.fail(where, prefix + name, f"must be in [0, 1], got {value!r}")
+    if model == "gilbert-elliott" and p_leave == 0:
+        c.fail(where, prefix + "p_leave", "must be > 0 (the bad state would never end)")
+    if len(c.problems) > before:
+        return None
+    return LinkModel(delay, jitter, kind, loss, model, p_enter, p_leave, burst)
 
 
 def _check_grid(c: _Checker, s: RunSettings, d: Deployment, where: str
@@ -559,6 +655,11 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
                    f"must be an integer in 0..{most} (as in [run])")
     if c.problems:
         raise TopologyError(c.problems)
+    if topo.settings.execution == "realtime" and topo.effective:
+        # The period and the links depend on dt and t_end: validate the whole file again.
+        data = tomllib.loads(topo.effective)
+        data.setdefault("run", {}).update(changes)
+        return parse(data, topo.path, limits)
     deployed = {k: v for k, v in changes.items() if k in DEPLOYMENT_FIELDS}
     problem = {k: v for k, v in changes.items() if k not in DEPLOYMENT_FIELDS}
     deployment = replace(topo.deployment, **deployed)

@@ -1,5 +1,6 @@
-"""One agent as its own asyncio process with its own Zenoh session: a Zenoh driver of one
-agentd.core.node.AgentNode.
+"""One agent as its own asyncio process with its own Zenoh session: the Zenoh plumbing
+(entities, liveliness, queries, telemetry, checkpoints) and the control plane around the
+driver of its agentd.core.node.AgentNode (agentd.runtime.lockstep).
 
 Protocol (README "Distributed execution"): declare subscriptions to the in-neighbours' stage
 keys, then the `alive` token; wait until in- and out-neighbours (and the observer, when
@@ -30,15 +31,16 @@ import zenoh
 
 from agentd.core.closed_loop import NonFiniteState
 from agentd.core.node import AgentNode, build_node
-from agentd.core.schedule import STAGES, exchanges_among, tag_of
+from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
 from agentd.formats import checkpoint, wire
 from agentd.runtime import faults
 from agentd.runtime.exit_codes import ExitCode
-from agentd.runtime.lifecycle import emit, name_thread, run_process, run_thread, say
+from agentd.runtime.lifecycle import emit, run_process, run_thread, say
+from agentd.runtime.lockstep import WAKE, LockstepDriver, NeighbourLost
 from agentd.runtime.pacing import Pacer
 from agentd.runtime.patience import Patience
-from agentd.runtime.placement import express_stages, pin_lockstep_thread
+from agentd.runtime.placement import express_stages
 from agentd.runtime.presence import Presence
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
@@ -47,29 +49,15 @@ EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT, EXIT_DISK = (
     ExitCode.OK, ExitCode.START_TIMEOUT, ExitCode.RUN_FAILED, ExitCode.END_TIMEOUT,
     ExitCode.DISK)
 RING_CAPACITY = 1024          # stage messages kept per neighbour; older ones are evicted
-WAKE = b"agentd-wake"         # session-local payload that wakes the lockstep thread
 RECOVERY_AFTER_S = 0.05       # waiting this long for one value: ask the sender's window,
 RECOVERY_MAX_S = 1.0          # or up to this long while values come late (patience.py)
 RECOVERY_HALF_LIFE_S = 5.0
-NUDGE_MEMORY = 4096           # (sender, tag) fetched by nudges, to recognise needless ones
-NUDGE_FETCH = 8               # tags a nudge asks for: a late value's successors are late
-                              # too; a gap (a later value in) asks for wire.MAX_PER_QUERY
-FETCH_TIMEOUT_S = 1.0
-LOCKSTEP_QUERIES = 2          # window queries the lockstep thread answers per step
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
 FAILURE_SEND_S = 0.1          # a failed agent's last batch: time to leave before the close
 IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
 
 
-class NeighbourLost(RuntimeError):
-    pass
-
-
 class StartTimeout(RuntimeError):
-    pass
-
-
-class ConflictingValues(NeighbourLost):
     pass
 
 
@@ -92,6 +80,7 @@ class AgentOptions:
     run_dir: str | None = None   # checkpoints go to <run_dir>/agent-<id>/; None: none
     resume: bool = False         # start from the newest valid checkpoint there
     tolerate_departures: bool = False   # restart policy on: a neighbour may leave and return
+    signal_at: tuple[tuple[int, str], ...] = ()   # testing only: (step, signal) to send self
 
 
 class Agent:
@@ -105,21 +94,18 @@ class Agent:
                  if opts.run_dir else None)
         self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
                                     spill=spill, on_spill_error=self._spill_failed)
-        self.recovered = 0               # stage values fetched from a sender's window
-        self.recovered_by_nudge = 0      # ... of those, by a nudge (the value was late)
-        self.recovered_needlessly = 0    # ... by a nudge, and then also arrived as sent
-        self._nudge_fetched: set[tuple[str, int]] = set()
-        self._failure: BaseException | None = None
-        self._recover_due = False
-        self._discard = faults.Discarder(opts.drop_fraction, agent_id)
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
-        self._catching_up: set[str] = set()   # resumed: in-neighbours still to catch up on
+        self.driver = LockstepDriver(
+            self.node, opts.run_id,
+            pacer=Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None,
+            checkpoint_every=topo.deployment.checkpoint_every if opts.run_dir else 0,
+            checkpoint=self._checkpoints.put, publish_batches=self._publish_batches,
+            discarder=faults.Discarder(opts.drop_fraction, agent_id),
+            publish_pause=opts.publish_pause)
+        self._signal_at = faults.SignalAt(opts.signal_at)
         self.resumed_from: int | None = None
         self._next_beat = 0.0
-        self.caught_up_wall: float | None = None   # when a resumed agent was back in step
-        self.lockstep_cpu = 0.0          # CPU time of the lockstep thread (s)
         self.peers_at_start: int | None = None
-        self.pacer = Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None
 
     # -- Zenoh plumbing (entities live in an ExitStack: undeclared before the close) -------
     def _open(self, stack: contextlib.ExitStack) -> None:
@@ -145,6 +131,8 @@ class Agent:
         self.history_q = self.session.declare_queryable(
             wire.history_key(run, me) + "/**", zenoh.handlers.RingChannel(64))
         declared += [self.stage_pub, self.telemetry_pub, self.window_q, self.history_q]
+        self.driver.attach(self.session, self._rings, self.stage_pub.put, self.window_q,
+                           self._window_replies)
         keys = [wire.alive_key(run, j) for j in self.in_nbrs]
         keys += [wire.alive_key(run, j) for j in self.out_nbrs]
         keys += [wire.done_key(run, j) for j in self.out_nbrs]
@@ -166,8 +154,8 @@ class Agent:
 
     def _abort(self, error: BaseException) -> None:
         """Stop the lockstep thread (from the control plane)."""
-        if self._failure is None:
-            self._failure = error
+        if self.driver.failure is None:
+            self.driver.failure = error
         self._wake_all()
 
     def _wake_all(self) -> None:
@@ -239,130 +227,8 @@ class Agent:
             payload = wire.encode_telemetry(batch)
             self.history.add(batch.first // self.topo.deployment.telemetry_batch, payload)
             self.telemetry_pub.put(payload)
-
-    def _lockstep(self) -> None:
-        """The lockstep thread: drive the node until its last point; its CPU time is
-        reported in the result (lockstep_cpu_s)."""
-        name_thread("lockstep")          # as tools/cpu_by_thread.py and /proc show it
-        pin_lockstep_thread()            # --placement split: onto the lockstep CPUs
-        cpu0 = time.thread_time()
-        try:
-            self._drive()
-        finally:
-            self.lockstep_cpu = time.thread_time() - cpu0
-
-    def _drive(self) -> None:
-        node, me, rings = self.node, self.id, self._rings
-        size = len(self.topo.outputs)
-        put, encode = self.stage_pub.put, wire.stage_encoder(size)
-        decode = wire.decode_stage
-        if self.opts.publish_pause > 0:
-            put = faults.Holder(put, self.opts.publish_pause)
-        nudge_fetched = self._nudge_fetched
-        outgoing, missing, advance = node.outgoing, node.missing, node.advance
-        discard = self._discard if self.opts.drop_fraction > 0 else None
-        every = STAGES * self.topo.deployment.checkpoint_every if self.opts.run_dir else 0
-        gap_fetched, final = -1, node.final
-        n_steps, coupling = self.topo.settings.n_steps, self.topo.settings.coupling
-        pacer = self.pacer
-
-        def stopping() -> bool:
-            return self._failure is not None
-
-        # A neighbour's window query (a nudge, a catch-up) is answered here too, a few per
-        # step, instead of waiting for the control plane's next tick (up to 100 ms while
-        # the lockstep runs); a flood stays the control plane's, bounded per tick.
-        window_q, window_replies = self.window_q, self._window_replies
-        while node.tag <= final:                 # one point per pass: advance() moves on
-            if pacer is not None and node.tag % STAGES == 0:
-                if self._catching_up:        # resumed: catch up at full speed, then pace
-                    pacer.restart()
-                else:
-                    pacer.wait_for(node.step, stopping)
-            value = outgoing()
-            if value is not None:
-                put(encode(me, *value))
-            j = missing()
-            while j is not None:
-                if j in self._catching_up:
-                    # Resumed from a checkpoint: take the values we need from each sender's
-                    # window in chunks of tags until a chunk comes back short of the values
-                    # its tags hold (the sender's frontier; under hold coupling a chunk of
-                    # 64 tags holds 16 values).
-                    tag = node.tag
-                    if self._fetch(j, tag) < exchanges_among(tag, wire.MAX_PER_QUERY,
-                                                             n_steps, coupling):
-                        self._catching_up.discard(j)
-                        if not self._catching_up:
-                            self.caught_up_wall = time.time()
-                    j = missing()
-                    continue
-                payload = rings[j].recv().payload.to_bytes()
-                if self._failure is not None:
-                    raise self._failure
-                if payload == WAKE:
-                    if self._recover_due:
-                        self._recover_due = False
-                        self._fetch(j, node.tag, NUDGE_FETCH, nudge=True)
-                elif discard is None or not discard(payload):
-                    try:
-                        value = decode(payload, j, size)
-                    except wire.WireError as exc:
-                        node.refuse(exc.reason)
-                    else:
-                        reason = node.deliver(j, value)
-                        if reason is not None:          # a conflict is always a drop too
-                            if node.conflict is not None:
-                                raise ConflictingValues(self._conflict_text())
-                            if nudge_fetched and reason == "stale tag":
-                                self._note_twin(j, tag_of(value[0], value[1]))
-                        if (tag_of(value[0], value[1]) > node.tag
-                                and gap_fetched != node.tag and node.waits_after_gap(j)):
-                            gap_fetched = node.tag          # once per awaited tag: a flood
-                            self._fetch(j, node.tag)        # of future tags costs one query
-                j = missing()
-            if advance():
-                self._publish_batches()
-            if node.tag % STAGES == 0:
-                serve_queries(window_q, window_replies, LOCKSTEP_QUERIES)
-            if every and node.tag % every == 0 and node.tag <= final:
-                self._checkpoints.put((node.step, node.snapshot()))
-
-    def _note_twin(self, j: str, tag: int) -> None:
-        """A stale value arrived as sent: needless if a nudge had already fetched it."""
-        if (j, tag) in self._nudge_fetched:
-            self._nudge_fetched.discard((j, tag))
-            self.recovered_needlessly += 1
-
-    def _fetch(self, j: str, tag: int, count: int = wire.MAX_PER_QUERY,
-               nudge: bool = False) -> int:
-        """Ask in-neighbour j's served window for `count` values from `tag` on (lockstep
-        thread); returns how many were new. A nudge's fetches are remembered (bounded) so
-        that their twins arriving later are recognised (patience.py)."""
-        got = 0
-        replies = self.session.get(
-            f"{wire.window_key(self.opts.run_id, j)}/**?{wire.window_parameters(tag, count)}",
-            consolidation=zenoh.ConsolidationMode.NONE, timeout=FETCH_TIMEOUT_S)
-        for reply in replies:
-            if reply.ok is None:
-                continue
-            try:
-                value = wire.decode_stage(reply.ok.payload.to_bytes(), j,
-                                          len(self.topo.outputs))
-            except wire.WireError as exc:
-                self.node.refuse(exc.reason)
-                continue
-            if self.node.deliver(j, value) is None:
-                self.recovered += 1
-                got += 1
-                if nudge:
-                    self.recovered_by_nudge += 1
-                    if len(self._nudge_fetched) >= NUDGE_MEMORY:
-                        self._nudge_fetched.clear()
-                    self._nudge_fetched.add((j, tag_of(value[0], value[1])))
-            if self.node.conflict is not None:
-                raise ConflictingValues(self._conflict_text())
-        return got
+        if self._signal_at:
+            self._signal_at(self.node.step)
 
     def _write_checkpoints(self) -> None:
         """Checkpoint writer (its own thread): snapshots from the lockstep, to disk. A write
@@ -415,13 +281,8 @@ class Agent:
         else:
             self.node.restore(snapshot)
             self.resumed_from = self.node.step
-        self._catching_up = set(self.in_nbrs)
+        self.driver.catching_up = set(self.in_nbrs)
         emit("resumed", id=self.id, step=self.resumed_from or 0)
-
-    def _conflict_text(self) -> str:
-        c = self.node.conflict
-        return (f"two different stage values from {c.sender!r} for step {c.step} stage "
-                f"{c.stage}: a second publisher on its key (or a non-deterministic agent)")
 
     async def _watch(self) -> None:
         """Progress, recovery nudges and the stall watchdog, while the lockstep runs."""
@@ -435,7 +296,7 @@ class Agent:
             answered = self._serve()
             self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
-            wait_s = patience.update(self.recovered_needlessly, now)
+            wait_s = patience.update(self.driver.recovered_needlessly, now)
             tag = node.tag
             waiting = tag == last_tag
             if not waiting:
@@ -448,7 +309,7 @@ class Agent:
                 return
             elif now - nudged > wait_s and (j := node.missing()) is not None:
                 nudged = now
-                self._recover_due = True
+                self.driver.recover_due = True
                 self._wake(j)
             # The next tick: soon while queries come in; while the lockstep waits, when the
             # next nudge is due (not every 20 ms: 64 waiting agents on 2 CPUs spent a third
@@ -469,7 +330,7 @@ class Agent:
                     tg.create_task(run_thread(self._write_checkpoints, f"checkpoints-{self.id}",
                                               stop=lambda: self._checkpoints.put(None)))
                 try:
-                    await run_thread(self._lockstep, f"lockstep-{self.id}",
+                    await run_thread(self.driver.run, f"lockstep-{self.id}",
                                      stop=lambda: self._abort(NeighbourLost("stopped")))
                 finally:
                     watch.cancel()
@@ -534,15 +395,16 @@ class Agent:
                 "(out-neighbours not done or observer did not confirm)")
         elif self.opts.run_dir:              # finished and recorded: nothing to resume
             shutil.rmtree(checkpoint.agent_dir(self.opts.run_dir, self.id), ignore_errors=True)
-        node = self.node
+        node, driver = self.node, self.driver
         emit("result", id=self.id, state=node.state, steps=node.integrator.step,
              dropped=node.dropped, drop_reasons=node.drop_reasons,
-             recovered=self.recovered, recovered_by_nudge=self.recovered_by_nudge,
-             recovered_needlessly=self.recovered_needlessly,
-             discarded=self._discard.count,
-             resumed_from=self.resumed_from, caught_up_wall=self.caught_up_wall,
-             pace_reanchored=self.pacer.reanchored if self.pacer else None,
-             run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=self.lockstep_cpu,
+             recovered=driver.recovery.recovered,
+             recovered_by_nudge=driver.recovered_by_nudge,
+             recovered_needlessly=driver.recovered_needlessly,
+             discarded=driver.discarder.count,
+             resumed_from=self.resumed_from, caught_up_wall=driver.caught_up_wall,
+             pace_reanchored=driver.pacer.reanchored if driver.pacer else None,
+             run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=driver.lockstep_cpu,
              peers_at_start=self.peers_at_start,
              cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)

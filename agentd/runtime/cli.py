@@ -9,7 +9,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import functools
-import io
 import json
 import math
 import os
@@ -29,8 +28,10 @@ from agentd.formats.topology import (
     with_overrides,
 )
 from agentd.runtime import paths
+from agentd.runtime.child import DEFAULT_STALL_S, ChildSpec, TestFaults, run_child
 from agentd.runtime.errors import InputError
 from agentd.runtime.exit_codes import ExitCode
+from agentd.runtime.lifecycle import say
 from agentd.runtime.network_checks import host_part, network, secure_network
 from agentd.runtime.placement import MESH_LIMIT, PLACEMENTS
 from agentd.runtime.zenoh_config import ZenohConfigError
@@ -41,13 +42,8 @@ OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
              "checkpoint_every")
 TEXT_OVERRIDES = ("coupling", "restart")
 INT_OVERRIDES = ("max_restarts", "checkpoint_every")
-LIMIT_FLAGS = ("max_steps", "max_agents")
-PASSED_TO_CHILDREN = (*OVERRIDES, *LIMIT_FLAGS, "set", "pace", "stall_timeout",
-                      "test_drop_fraction", "test_publish_pause", "test_observer_isolate",
-                      "run_dir")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
-DEFAULT_STALL_S = 30.0
 
 
 def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
@@ -71,6 +67,17 @@ def _number_in(low: float, high: float, *, low_open: bool, high_open: bool,
 seconds = _number_in(0.0, MAX_TIMEOUT_S, low_open=True, high_open=False, unit=" s")
 fraction = _number_in(0.0, 1.0, low_open=False, high_open=True)
 pause = _number_in(0.0, 5.0, low_open=True, high_open=False, unit=" s")  # < stall timeout
+
+
+def signal_at(text: str) -> tuple[str, int, str]:
+    """WHO@STEP=SIG (testing only): agent WHO, or "observer", sends itself SIG (KILL, STOP,
+    TERM) once past STEP."""
+    from agentd.runtime.faults import SIGNALS
+    who, _, rest = text.partition("@")
+    step, _, name = rest.partition("=")
+    if not who or not step.isdigit() or name not in SIGNALS:
+        raise argparse.ArgumentTypeError(f"not WHO@STEP=KILL|STOP|TERM: {text!r}")
+    return who, int(step), name
 
 
 def count(text: str) -> int:
@@ -107,6 +114,10 @@ def _parser() -> argparse.ArgumentParser:
                        "(default 3)")
         g.add_argument("--checkpoint-every", help="steps between an agent's checkpoints "
                        f"(default {Deployment.checkpoint_every})")
+        g.add_argument("--execution", choices=("lockstep", "realtime"),
+                       help="lockstep (default: exact, every agent waits for its "
+                            "neighbours) or realtime (sampled agents on their own clocks, "
+                            "the [network] impairments; simulate runs its twin)")
         g.add_argument("--set", action="append", default=[], metavar="PATH=VALUE",
                        help="set any field of the file, validated as the file is: "
                             "defaults.gamma=0.2, agents.3.x0=1.5, "
@@ -155,6 +166,15 @@ def _parser() -> argparse.ArgumentParser:
         # one linked to nobody (as if no link came back) and it has to find its way back.
         sp.add_argument("--test-observer-isolate", action="store_true",
                         help=argparse.SUPPRESS)
+        # Testing only: every Zenoh link of the run has this lease (Zenoh's default 10 s),
+        # so that a test of a pause past the lease takes seconds.
+        sp.add_argument("--test-lease", type=_number_in(1.0, 10.0, low_open=False,
+                                                        high_open=False, unit=" s"),
+                        default=None, help=argparse.SUPPRESS)
+        # Testing only: agent WHO (or the observer) kills or stops itself once past STEP,
+        # so that a fault lands at the same point of the run on any machine.
+        sp.add_argument("--test-signal", type=signal_at, action="append", default=[],
+                        metavar="WHO@STEP=SIG", help=argparse.SUPPRESS)
 
     def lockstep_timing(sp: argparse.ArgumentParser) -> None:
         sp.add_argument("--pace", type=_number_in(0.0, 1e9, low_open=True, high_open=False),
@@ -197,6 +217,11 @@ def _parser() -> argparse.ArgumentParser:
                     help="rejoin a running split run from this host's checkpoints (after "
                          "this host's launcher and processes died; needs --run-id)")
     sp.add_argument("--quiet", action="store_true", help="no progress lines")
+    # Testing only: with --restart on-failure, a child silent this long is killed (and so
+    # restarted); shorter than the default 5 s for tests that stop a child on purpose.
+    sp.add_argument("--test-hang-after", type=_number_in(1.0, 9.0, low_open=False,
+                                                         high_open=False, unit=" s"),
+                    default=None, help=argparse.SUPPRESS)
     sp.add_argument("--agents", metavar="IDS",
                     help="start only these agents here, comma-separated ('none' for none): "
                          "the rest of the run is on other hosts (needs --run-id)")
@@ -262,6 +287,24 @@ def _parser() -> argparse.ArgumentParser:
                     help="where to write the figures (default: figures)")
     sp.add_argument("--format", choices=["png", "svg", "pdf"], default="png")
 
+    sp = sub.add_parser("sweep", help="run a grid of --set values; a table and plots of "
+                        "each point's metrics")
+    sp.add_argument("topology", help="topology file (TOML)")
+    sp.add_argument("--set", action="append", default=[], metavar="PATH=V1,V2,...",
+                    help="a field and its values (repeatable: the grid is every "
+                         "combination); one value: a fixed override")
+    sp.add_argument("-o", "--out-dir", required=True, metavar="DIR",
+                    help="where sweep.csv, sweep.parquet and the plots go")
+    sp.add_argument("-j", "--jobs", type=count, default=None,
+                    help="worker processes (default: one per CPU)")
+    sp.add_argument("--launch", action="store_true",
+                    help="run each point as agent processes (agentd launch), one at a "
+                         "time, instead of in-process simulations")
+    sp.add_argument("--format", choices=["png", "svg", "pdf"], default="png")
+    sp.add_argument("--max-steps", type=count, default=None, help=argparse.SUPPRESS)
+    sp.add_argument("--max-agents", type=count, default=None, help=argparse.SUPPRESS)
+    force(sp)
+
     sp = sub.add_parser("export", help="a recording as a table: one row per (agent, step)")
     sp.add_argument("recording", metavar="RRD")
     sp.add_argument("--format", choices=["csv", "parquet"], required=True)
@@ -290,9 +333,8 @@ def _limits(args: argparse.Namespace) -> Limits:
                   max_agents=args.max_agents or DEFAULT_LIMITS.max_agents)
 
 
-def _topology(args: argparse.Namespace) -> Topology:
-    limits = _limits(args)
-    topo = load(args.topology, limits, args.set)
+def _changes(args: argparse.Namespace) -> dict[str, object]:
+    """The command line's overrides of [run], typed (with_overrides checks their values)."""
     changes: dict[str, object] = {}
     for key in OVERRIDES:
         raw = getattr(args, key)
@@ -306,7 +348,12 @@ def _topology(args: argparse.Namespace) -> Topology:
         except ValueError:
             raise TopologyError([f"{args.topology}: command line: --{key.replace('_', '-')}: "
                                  f"not a number: {raw!r}"]) from None
-    return with_overrides(topo, limits, **changes)
+    return changes
+
+
+def _topology(args: argparse.Namespace) -> Topology:
+    limits = _limits(args)
+    return with_overrides(load(args.topology, limits, args.set), limits, **_changes(args))
 
 
 def _stall_timeout(args: argparse.Namespace) -> float:
@@ -323,18 +370,20 @@ def _check_pace(args: argparse.Namespace, topo: Topology) -> None:
                          f"{_stall_timeout(args):g} s)")
 
 
-def _child_args(args: argparse.Namespace) -> tuple[str, ...]:
-    out: list[str] = []
-    for key in PASSED_TO_CHILDREN:
-        raw = getattr(args, key, None)
-        if raw is True:                               # a flag
-            out.append(f"--{key.replace('_', '-')}")
-        elif isinstance(raw, list):                   # repeatable (--set)
-            for item in raw:
-                out += [f"--{key.replace('_', '-')}", str(item)]
-        elif raw is not None and raw is not False:
-            out += [f"--{key.replace('_', '-')}", str(raw)]
-    return tuple(out)
+def _child_spec(args: argparse.Namespace, role: str, run_id: str, **own: object) -> ChildSpec:
+    """What every child of this command line shares (the launcher fills in the rest)."""
+    own.setdefault("run_dir", args.run_dir)
+    return ChildSpec(role=role, topology=args.topology, run_id=run_id, sets=tuple(args.set),
+                     changes=tuple(_changes(args).items()), limits=_limits(args),
+                     start_timeout=args.start_timeout, stall_timeout=_stall_timeout(args),
+                     pace=args.pace or 0.0,
+                     resume=getattr(args, "resume", False),
+                     faults=TestFaults(drop_fraction=args.test_drop_fraction or 0.0,
+                                       publish_pause=args.test_publish_pause or 0.0,
+                                       observer_isolate=args.test_observer_isolate,
+                                       signals=tuple(args.test_signal),
+                                       lease_s=args.test_lease or 0.0),
+                     **own)
 
 
 def _inputs(args: argparse.Namespace) -> dict[str, str | None]:
@@ -404,9 +453,13 @@ def cmd_keys(args: argparse.Namespace) -> int:
 def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
+    if topo.settings.execution == "realtime":
+        raise InputError(f"{args.topology}: run.execution: \"realtime\" runs as its simulated "
+                         "twin (`agentd simulate`); agent processes on their own clocks are "
+                         "not built yet")
     _outputs(args, **{"--record": args.record, "--json": args.json})
     _check_pace(args, topo)
-    host_part(args, topo)
+    args = host_part(args, topo)
     net = network(args, launch=True)
     agents = _agent_subset(args, topo)
     if (agents is not None or args.expect_observer) and not args.run_id:
@@ -420,14 +473,17 @@ def cmd_launch(args: argparse.Namespace) -> int:
     if args.keys:
         net = secure_network(args, topo, net, run_id)
     default_run_dir = args.run_dir is None
-    args.run_dir = _run_dir(args, run_id)
+    run_dir = _run_dir(args, run_id)
     opts = launcher.LaunchOptions(run_id=run_id, record=args.record,
-                                  child_args=_child_args(args), agents=agents,
+                                  child=_child_spec(args, "agent", run_id, run_dir=run_dir),
+                                  agents=agents,
                                   expect_observer=args.expect_observer,
                                   start_timeout=args.start_timeout, json_path=args.json,
                                   quiet=args.quiet, resume=args.resume,
                                   placement=args.placement, local_links=args.local_links,
                                   spawn=args.spawn,
+                                  **({"hung_after": args.test_hang_after}
+                                     if args.test_hang_after else {}),
                                   error_estimate=(lambda: _error_estimate(args, topo))
                                   if args.error_estimate else None)
     try:
@@ -435,7 +491,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     finally:
         if default_run_dir:              # runs/<run id>: left only if it holds checkpoints
             with contextlib.suppress(OSError):
-                os.rmdir(args.run_dir)
+                os.rmdir(run_dir)
 
 
 def cmd_simulate(args: argparse.Namespace) -> int:
@@ -466,6 +522,11 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     finals = {i: topo.agent(i).output_of(y) for i, y in traj.final_state.items()}
     summary = summarize(topo, finals)
     print(format_table(summary))
+    realtime = None
+    if traj.links is not None:
+        from agentd.core.twin import link_report
+        realtime = {"period": topo.settings.period, "links": link_report(traj.links)}
+        print(format_links(realtime["links"], topo.settings.period))
     if args.record:
         from agentd.formats.recording import record_trajectory
         scalars = record_trajectory(args.record, traj)
@@ -473,10 +534,20 @@ def cmd_simulate(args: argparse.Namespace) -> int:
     estimate = _error_estimate(args, topo, traj if args.solver == "reference" else None)
     _write_json(args.json, results.document(
         "simulate", topo, "reached" if summary["reached"] else "not-reached",
-        summary=summary, error_estimate=estimate,
+        summary=summary, error_estimate=estimate, realtime=realtime,
         final_state={i: results.final(topo.outputs, finals[i], y)
                      for i, y in traj.final_state.items()}))
     return ExitCode.OK if summary["reached"] else ExitCode.NOT_REACHED
+
+
+def format_links(links: dict[str, dict], period: float) -> str:
+    """The realtime summary: per link, samples lost and the age of the samples used."""
+    rows = [f"{'link':>10} {'lost':>8} {'late':>6} {'age p50':>8} {'age p99':>8} "
+            f"{'age max':>8}  (ticks of {period:g} s)"]
+    for name, r in links.items():
+        rows.append(f"{name:>10} {r['lost']:>8} {r['late']:>6} {r['age_p50']!s:>8} "
+                    f"{r['age_p99']!s:>8} {r['age_max']!s:>8}")
+    return "\n".join(rows)
 
 
 def _error_estimate(args: argparse.Namespace, topo: Topology, traj=None) -> dict | None:
@@ -541,30 +612,21 @@ def cmd_check(args: argparse.Namespace) -> int:
 
 
 def cmd_agent(args: argparse.Namespace) -> int:
-    from agentd.runtime import agent
+    """One agent process by hand (the launcher starts its own through agentd.runtime.child)."""
     topo = _topology(args)
-    if args.id not in topo.graph.ids:
-        raise InputError(f"{args.topology}: --id: no agent {args.id!r} in the file")
     _check_pace(args, topo)
-    opts = agent.AgentOptions(run_id=_run_id(args.run_id), record=args.record,
-                              start_timeout=args.start_timeout, pace=args.pace or 0.0,
-                              stall_timeout=_stall_timeout(args),
-                              drop_fraction=args.test_drop_fraction or 0.0,
-                              publish_pause=args.test_publish_pause or 0.0,
-                              run_dir=args.run_dir, resume=args.resume,
-                              tolerate_departures=(topo.deployment.restart == "on-failure"
-                                                   or args.resume))
-    return agent.main(topo, args.id, opts, network(args))
+    spec = _child_spec(args, "agent", _run_id(args.run_id), agent_id=args.id,
+                       record=args.record, network=network(args))
+    return run_child(spec, topo)
 
 
 def cmd_observer(args: argparse.Namespace) -> int:
-    from agentd.runtime import observer
+    """The observer by hand (the launcher starts its own through agentd.runtime.child)."""
     topo = _topology(args)
-    paths.check_outputs(_inputs(args), {"--out": args.out}, replace=True)  # launcher checked
-    opts = observer.ObserverOptions(run_id=_run_id(args.run_id), path=args.out,
-                                    start_timeout=args.start_timeout, resume=args.resume,
-                                    isolate=args.test_observer_isolate)
-    return observer.main(topo, opts, network(args))
+    paths.check_outputs(_inputs(args), {"--out": args.out}, replace=True)
+    spec = _child_spec(args, "observer", _run_id(args.run_id), out=args.out,
+                       network=network(args))
+    return run_child(spec, topo)
 
 
 def _recording(path: str, flag: str = "RRD") -> None:
@@ -633,28 +695,48 @@ def cmd_export(args: argparse.Namespace) -> int:
     return ExitCode.OK
 
 
+def cmd_sweep(args: argparse.Namespace) -> int:
+    from agentd.formats import sweep as table
+    from agentd.runtime import sweep
+    paths.regular_input(args.topology, "topology")
+    inputs = {"topology": args.topology}
+    paths.output_directory(args.out_dir, "-o", inputs)
+    out = Path(args.out_dir)
+    for name in ("sweep.csv", "sweep.parquet"):
+        paths.not_an_input(out / name, "-o", inputs)
+        if out.is_dir():
+            paths.writable_file(out / name, "-o", replace=args.force)
+    try:
+        swept, rows = sweep.run(args.topology, args.set, str(out), launch=args.launch,
+                                jobs=args.jobs or sweep.default_jobs(), limits=_limits(args))
+    except table.GridError as exc:
+        raise InputError(f"{args.topology}: {exc}") from None
+    out.mkdir(parents=True, exist_ok=True)
+    table.write_csv(out / "sweep.csv", swept, rows)
+    table.write_parquet(out / "sweep.parquet", swept, rows)
+    print(out / "sweep.csv")
+    print(out / "sweep.parquet")
+    if swept:
+        try:
+            for path in table.plot(out, swept, rows, args.format):
+                print(path)
+        except ImportError:
+            say("sweep: no plots (install the plot extra: pip install -e '.[plot]')")
+    failed = [r for r in rows if r["status"] == "failed"]
+    for r in failed:
+        say(f"sweep: point {r['point']} failed: {r.get('reason')}")
+    return ExitCode.RUN_FAILED if failed else ExitCode.OK
+
+
 COMMANDS = {"launch": cmd_launch, "keys": cmd_keys, "simulate": cmd_simulate, "check": cmd_check,
             "plot": cmd_plot, "export": cmd_export, "agent": cmd_agent,
-            "observer": cmd_observer}
-
-
-def preload(argv: list[str]) -> None:
-    """In the zygote, before it forks the child that will run `argv`: load the topology
-    that child will load, so that every forked child inherits the validated file
-    (formats.topology keeps the last one it loaded and hands it out again for the same
-    bytes). Silent: a bad command line or file is the child's to report."""
-    with contextlib.redirect_stderr(io.StringIO()), contextlib.redirect_stdout(io.StringIO()):
-        try:
-            args = _parser().parse_args(argv)
-        except SystemExit:
-            return
-    if args.command in ("agent", "observer"):
-        with contextlib.suppress(Exception):
-            load(args.topology, _limits(args), args.set)
+            "observer": cmd_observer, "sweep": cmd_sweep}
 
 
 def main(argv: list[str] | None = None) -> int:
     args = _parser().parse_args(argv)
+    if getattr(args, "execution", None):         # --execution X is --set run.execution=X
+        args.set = [*args.set, f"run.execution={args.execution}"]
     try:
         return COMMANDS[args.command](args)
     except TopologyError as exc:

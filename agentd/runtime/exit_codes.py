@@ -38,7 +38,8 @@ MEANINGS: dict[ExitCode, tuple[str, str, str]] = {
                          "started", "same", "same"),
     ExitCode.CHILD_FAILED: ("a child process failed (its name and code are printed), or the "
                             "recording is suspect (`status = suspect`)", "", ""),
-    ExitCode.RUN_FAILED: ("`simulate`: the state became non-finite or a law raised",
+    ExitCode.RUN_FAILED: ("`simulate`: the state became non-finite or a law raised; "
+                          "`sweep`: a grid point did",
                           "run failed (a neighbour left or stalled, state became non-finite, "
                           "a law raised, conflicting stage values)", ""),
     ExitCode.END_TIMEOUT: ("", "end not confirmed in time", ""),

@@ -36,24 +36,31 @@ from dataclasses import dataclass, field, replace
 
 from agentd.core.samples import batch_count
 from agentd.core.spec import Topology
-from agentd.core.summary import format_table, summarize
 from agentd.formats import results as results_doc
 from agentd.formats import wire
+from agentd.runtime.child import ChildSpec, resumed
 from agentd.runtime.exit_codes import NOT_RESTARTED, ExitCode
+from agentd.runtime.launch_plan import (
+    OBSERVER_LINK,
+    NetworkPlan,
+    RunFacts,
+    agent_link,
+    needs_private_dir,
+    plan_network,
+    report,
+    where_we_looked,
+)
 from agentd.runtime.lifecycle import PARENT_ENV, say, show
 from agentd.runtime.placement import (
     MESH_LIMIT,
     child_environment,
     resolve,
     runtime_environment,
-    sparse_links,
 )
 from agentd.runtime.signals import SignalBridge
-from agentd.runtime.zenoh_config import NetworkOptions, open_session
+from agentd.runtime.zenoh_config import NetworkOptions, open_session, with_lease
 from agentd.runtime.zygote_client import ForkedProcess, Zygote
 
-EXIT_REACHED, EXIT_NOT_REACHED, EXIT_CHILD_FAILED, EXIT_INTERRUPTED = (
-    ExitCode.OK, ExitCode.NOT_REACHED, ExitCode.CHILD_FAILED, ExitCode.INTERRUPTED)
 STOP_GRACE_S = 5.0
 OBSERVER_GRACE_S = 20.0
 MAX_LINE = 1 << 20            # a child's output line longer than this is cut (never fatal)
@@ -64,7 +71,6 @@ HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is kill
 SILENT_AFTER_S = 1.5          # a live child reports every 0.5 s: silent this long when the
                               # run fails, it is named as the likely cause (a stopped agent)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
-EXIT_BAD_INPUT = ExitCode.BAD_INPUT
 PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
 
 
@@ -82,7 +88,7 @@ def free_loopback_endpoint() -> str:
 class LaunchOptions:
     run_id: str
     record: str | None                    # .rrd path, or None for no observer
-    child_args: tuple[str, ...] = ()      # overrides passed through to every child
+    child: ChildSpec | None = None        # what every child shares (role, network: its own)
     agents: tuple[str, ...] | None = None  # subset to start here (None: all; () : none)
     expect_observer: bool = False          # the run is recorded on another host
     start_timeout: float = 30.0
@@ -93,23 +99,25 @@ class LaunchOptions:
     placement: str = "auto"               # CPUs of the children's threads (placement.py)
     local_links: str = "unix"              # this host's links: "unix" sockets or loopback "tcp"
     spawn: str = "fork"                    # children forked from a zygote, or "exec"
+    hung_after: float = HUNG_AFTER_S       # restart policy: silent this long is hung
 
 
 @dataclass
 class Child:
     name: str
     proc: asyncio.subprocess.Process | ForkedProcess
-    command: list[str] = field(default_factory=list)
+    spec: ChildSpec
+    index: int                             # its place among this host's children (its CPU)
     events: list[dict] = field(default_factory=list)
     step: int = 0
     heard: float = 0.0                     # monotonic time of its last output line
     spoke: bool = False                    # has output a line since it was (re)started
     restarts: int = 0
 
-    def hung(self, now: float, start_grace: float) -> bool:
+    def hung(self, now: float, start_grace: float, after: float = HUNG_AFTER_S) -> bool:
         """Silent for longer than a live child ever is (it reports every 0.5 s), or, before
         its first line, for longer than a start-up may take."""
-        return now - self.heard > (HUNG_AFTER_S if self.spoke else start_grace)
+        return now - self.heard > (after if self.spoke else start_grace)
 
 
 class Launcher:
@@ -125,52 +133,31 @@ class Launcher:
         self._zygote: Zygote | None = None       # forks the children (--spawn fork)
         self.spawned_s: float | None = None      # when every child had been started
 
-    def _command(self, role: str, *extra: str, link: str) -> list[str]:
-        """A child's command line; `link` names its own Unix socket (peer mesh only)."""
-        own = (["--listen", self._socket(link)]
-               if self._private_dir and self.child_net.mode == "peer" else [])
-        if own and not self.child_net.gossip:            # the sparse mesh
-            for peer in self._sparse_links(link):
-                own += ["--connect", self._socket(peer)]
-        return [sys.executable, "-m", "agentd", role, self.topo.path,
-                "--run-id", self.opts.run_id, "--start-timeout", str(self.opts.start_timeout),
-                *self.opts.child_args, *self.child_net.to_args(), *own, *extra]
+    def _spec(self, role: str, link: str, **own: object) -> ChildSpec:
+        return replace(self.opts.child, role=role, network=self.plan.of(link), **own)
 
-    def _socket(self, link: str) -> str:
-        return f"unixsock-stream/{self._private_dir}/{link}.sock"
-
-    def _sparse_links(self, link: str) -> list[str]:
-        """The sockets a child of the sparse mesh connects to: the observer ("obs") to every
-        agent, agent k ("a<k>") to its graph neighbours started before it."""
-        local = self._local_agents()
-        if link == "obs":
-            return [f"a{k}" for k in range(len(local))]
-        edges = ((e.source, e.listener) for e in self.topo.graph.edges)
-        return [f"a{j}" for j in sparse_links(local, edges)[int(link[1:])]]
-
-    async def _start(self, cmd: list[str]) -> asyncio.subprocess.Process | ForkedProcess:
-        index = next((k for k, c in enumerate(self.children) if c.command == cmd),
-                     len(self.children))               # a restarted child keeps its CPU
+    async def _start(self, spec: ChildSpec, index: int
+                     ) -> asyncio.subprocess.Process | ForkedProcess:
         placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT)
         env = {**os.environ, PARENT_ENV: str(os.getpid()), **runtime_environment(),
-               **child_environment(index, placement, role=cmd[3],
+               **child_environment(index, placement, role=spec.role,
                                    agents=len(self._local_agents()))}
-        if self._zygote is not None and cmd[:3] == [sys.executable, "-m", "agentd"]:
+        if self._zygote is not None:
             try:
-                return await self._zygote.spawn(cmd[3:], env)
+                return await self._zygote.spawn(spec, env)
             except OSError as exc:
                 self._say(f"launcher: cannot fork from the zygote ({exc}); starting "
                           "children with exec")
                 zygote, self._zygote = self._zygote, None
                 await zygote.close()
         return await asyncio.create_subprocess_exec(
-            *cmd, stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+            *spec.argv(), stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
             stdin=asyncio.subprocess.DEVNULL, start_new_session=True, env=env)
 
-    async def _spawn(self, name: str, cmd: list[str]) -> None:
-        if self.opts.resume:
-            cmd = [*cmd, "--resume"]
-        self.children.append(Child(name, await self._start(cmd), cmd, heard=time.monotonic()))
+    async def _spawn(self, spec: ChildSpec) -> None:
+        index = len(self.children)
+        self.children.append(Child(spec.name, await self._start(spec, index), spec, index,
+                                   heard=time.monotonic()))
 
     async def _read_events(self, child: Child) -> None:
         async for line in lines(child.proc.stdout):
@@ -203,10 +190,8 @@ class Launcher:
             self._say(f"launcher: {child.name} {_ended(code)}; restarting it "
                       f"({child.restarts} of {self.topo.deployment.max_restarts}), it resumes "
                       "from its checkpoint")
-            cmd = child.command if "--resume" in child.command else [*child.command,
-                                                                      "--resume"]
-            child.command, child.heard, child.spoke = cmd, time.monotonic(), False
-            child.proc = await self._start(cmd)
+            child.spec, child.heard, child.spoke = resumed(child.spec), time.monotonic(), False
+            child.proc = await self._start(child.spec, child.index)
         if code == 0 or self._stop.is_set():
             return
         if code == ExitCode.RECORDING_SUSPECT and child.name == "observer":
@@ -274,7 +259,8 @@ class Launcher:
             await asyncio.sleep(0.5)
             now = time.monotonic()
             for c in self.children:
-                if c.proc.returncode is None and c.hung(now, self.opts.start_timeout):
+                if c.proc.returncode is None and c.hung(now, self.opts.start_timeout,
+                                                        self.opts.hung_after):
                     self._say(f"launcher: {c.name} silent for {now - c.heard:.1f} s "
                               "(stopped or hung); killing it")
                     c.heard = now
@@ -343,15 +329,16 @@ class Launcher:
     async def run(self) -> int:
         self.t0 = time.perf_counter()
         self.t0_clock = time.monotonic()    # the children's clock for `started` events
-        hub_net, self.child_net = self._hub_and_children()
+        self.plan = self._network_plan()
+        lease = self.opts.child.faults.lease_s if self.opts.child else 0.0
         try:
-            hub = open_session(hub_net)
+            hub = open_session(with_lease(self.plan.hub, lease) if lease else self.plan.hub)
         except Exception as exc:        # zenoh.ZError: e.g. an endpoint that cannot be bound
             self._remove_private_dir()
             self._say(f"launcher: cannot open the Zenoh hub: {exc}")
             self._write_json({"status": "failed", "reasons": [f"Zenoh hub: {exc}"],
                               "run_id": self.opts.run_id})
-            return EXIT_BAD_INPUT
+            return ExitCode.BAD_INPUT
         progress = asyncio.create_task(self._progress())
         hangs = asyncio.create_task(self._watch_for_hangs())
         try:
@@ -369,16 +356,13 @@ class Launcher:
                               f"Zenoh network by {', '.join(clash)}; choose another --run-id")
                     self._write_json({"status": "failed", "run_id": self.opts.run_id,
                                       "reasons": [f"run id in use by {', '.join(clash)}"]})
-                    return EXIT_BAD_INPUT
+                    return ExitCode.BAD_INPUT
             if self.opts.record:
-                await self._spawn("observer", self._command("observer", "--out",
-                                                             self.opts.record, link="obs"))
+                await self._spawn(self._spec("observer", OBSERVER_LINK, out=self.opts.record))
             observed = bool(self.opts.record) or self.opts.expect_observer
             for k, a in enumerate(self._local_agents()):
-                await self._spawn(f"agent {a}",
-                                  self._command("agent", "--id", a,
-                                                *(["--record"] if observed else []),
-                                                link=f"a{k}"))
+                await self._spawn(self._spec("agent", agent_link(k), agent_id=a,
+                                             record=observed))
             self.spawned_s = time.perf_counter() - self.t0
             watchers = [asyncio.create_task(self._watch(c)) for c in self.children]
             all_done = asyncio.ensure_future(asyncio.gather(*watchers))
@@ -401,29 +385,16 @@ class Launcher:
             say("")
         return self._report(time.perf_counter() - self.t0)
 
-    def _hub_and_children(self) -> tuple[NetworkOptions, NetworkOptions]:
-        """The hub's network options and its local children's. The local links are Unix
-        sockets in a directory only this user can enter (mkdtemp: 0700), so no other local
-        user can join the run (loopback TCP with `local_links = "tcp"`). Secure mode: the
-        hub is a router speaking mutual TLS to other hosts under its access control. On a
-        LAN or in secure mode the children are clients of the hub as a router. Otherwise
-        they are peers, each listening on its own socket: up to MESH_LIMIT processes they
-        meet at the hub and link to each other by gossip; above it, on Unix sockets, they
-        link along the graph's edges only (`_sparse_links`; the hub has no link); above it
-        on loopback TCP, whose ports are not known in advance, they are the hub's clients."""
-        if self.net.tls or self.opts.local_links == "unix":
+    def _network_plan(self) -> NetworkPlan:
+        """This host's links (launch_plan.plan_network), after making the private
+        directory of its Unix sockets or finding a free loopback port for its hub."""
+        private = needs_private_dir(self.net, self.opts.local_links)
+        if private:
             self._private_dir = private_dir()
-            local = f"unixsock-stream/{self._private_dir}/hub.sock"
-        else:
-            local = free_loopback_endpoint()
-        sparse = self._process_count() > MESH_LIMIT
-        if sparse and self._private_dir and not (self.net.tls or self.net.is_lan):
-            return NetworkOptions(listen=(local,), gossip=False), NetworkOptions(gossip=False)
-        if self.net.tls or self.net.is_lan or sparse:
-            return (replace(self.net, mode="router", gossip=False, extra_listen=(local,)),
-                    NetworkOptions(connect=(local,), mode="client"))
-        return (NetworkOptions(listen=(local,)),
-                NetworkOptions(connect=(local,)))
+        edges = ((e.source, e.listener) for e in self.topo.graph.edges)
+        return plan_network(self.net, self._local_agents(), edges, bool(self.opts.record),
+                            private_dir=self._private_dir,
+                            loopback=None if private else free_loopback_endpoint())
 
     def _process_count(self) -> int:
         return len(self._local_agents()) + (1 if self.opts.record else 0)
@@ -446,18 +417,6 @@ class Launcher:
             keys = {str(r.ok.key_expr) for r in replies if r.ok is not None}
             return sorted(mine[k] for k in keys & mine.keys())
         return await asyncio.to_thread(probe)
-
-    def _where_we_looked(self) -> str:
-        n = self.net
-        looked = [f"listening on {', '.join(n.listen)}" if n.listen else "",
-                  f"connecting to {', '.join(n.connect)}" if n.connect else "",
-                  "multicast scouting on" if n.multicast else "",
-                  f"Zenoh config {n.config_file}" if n.config_file else ""]
-        looked = [x for x in looked if x] or ["127.0.0.1 only (no LAN options given)"]
-        return (f"launcher: the start barrier timed out. This host's hub was "
-                f"{'; '.join(looked)}. Every host must run `agentd launch` with "
-                f"--run-id {self.opts.run_id} and reach another host's --listen endpoint "
-                "(see README, Running on a LAN).")
 
     def _local_agents(self) -> list[str]:
         if self.opts.agents is None:
@@ -496,82 +455,25 @@ class Launcher:
         return max(times) if times else None
 
     def _report(self, wall: float) -> int:
-        results = self._results()
-        local = self._local_agents()
-        base = {"run_id": self.opts.run_id, "wall_s": wall,
-                "agents": {i: results[i] for i in local if i in results},
-                "observer": results.get("observer")}
-        if self.interrupted:
-            self._write_json({"status": "interrupted", "reasons": ["interrupted by signal"],
-                              **base})
-            return EXIT_INTERRUPTED
-        if self.failed or any(i not in results for i in local):
-            names = ", ".join(f"{n} (exit {c})" for n, c in self.failed) or "unknown"
-            reasons = [f"agent {e['id']}: {e.get('what', 'state became non-finite')} at step "
-                       f"{e['step']} (t = {e['t']:.6g} s)" for c in self.children
-                       for e in c.events if e.get("event") == "non_finite"]
-            reasons = self._disk_reasons() + reasons
-            reasons += [f"{n} exited with code {c}" for n, c in self.failed] + self.silent
-            reasons += self._suspect(results.get("observer"))
-            self._say(f"launcher: run failed: {reasons[0] if reasons else names}")
-            if any(c == ExitCode.START_TIMEOUT for _, c in self.failed):
-                self._say(self._where_we_looked())
-            self._write_json({"status": "failed", "reasons": reasons, **base})
-            return EXIT_CHILD_FAILED
-        observer = results.get("observer")
-        finals: dict[str, tuple[float, ...]] = {}
-        for a in self.topo.agents:
-            if a.id in results:
-                finals[a.id] = a.output_of(results[a.id]["state"])
-            elif observer and observer["agents"][a.id]["final"]:
-                final = observer["agents"][a.id]["final"]   # a remote agent, as recorded
-                finals[a.id] = a.output_of(final["plant_state"])
-        split = self.opts.agents is not None       # a host column only for split runs
-        extra = {i: {**({"host": "here"} if split else {}), "dropped": results[i]["dropped"],
-                     "cpu_s": f"{results[i]['cpu_s']:.2f}",
-                     "rss_MB": f"{results[i]['rss_mb']:.0f}"} for i in local}
-        extra.update({i: {"host": "remote"} for i in finals if i not in local})
-        summary = None
-        if len(finals) == len(self.topo.agents):
-            summary = summarize(self.topo, finals)
-            show(format_table(summary, extra))
-        else:
-            show(f"{self.topo.name}: this host ran agents {', '.join(local) or 'none'}; "
-                 "the summary is printed on the host that records")
-            for i in local:
-                show(f"  agent {i}: final state {results[i]['state'][:2]}")
-        show(f"wall time {wall:.2f} s for {len(local)} agent processes, run id "
-             f"{self.opts.run_id}")
-        if observer:
-            show(f"recorded {observer['scalars']} scalars to {observer['path']}")
-        reached = summary is None or summary["reached"]
-        status = "reached" if summary and reached else "not-reached" if summary else "completed"
-        suspect = self._suspect(observer)
-        if suspect:
-            status = "suspect"
-            for reason in suspect:
-                self._say(f"launcher: {reason}")
-        estimate = self.opts.error_estimate() if self.opts.error_estimate else None
-        final_state = {i: results_doc.final(self.topo.outputs, finals[i],
-                                            results[i]["state"] if i in results else None)
-                       for i in finals}
-        self._write_json({"status": status, **base, "summary": summary,
-                          "final_state": final_state, "error_estimate": estimate,
-                          "reasons": suspect, "warnings": self._disk_reasons(),
-                          "launcher_cpu_s": time.process_time(),
-                          "startup_s": self._startup_s(), "spawned_s": self.spawned_s})
-        if suspect:
-            return EXIT_CHILD_FAILED
-        return EXIT_REACHED if reached else EXIT_NOT_REACHED
-
-    def _suspect(self, observer: dict | None) -> list[str]:
-        """The observer's conflicts (telemetry batches that differed from recorded ones:
-        somebody else published on an agent's key) as reasons; none: []."""
-        conflicts = (observer or {}).get("conflicts") or {}
-        size = self.topo.deployment.telemetry_batch
-        return [f"recording suspect: agent {a}: {len(ks)} telemetry batches differ from the "
-                f"recorded ones (steps {ks[0] * size}-{ks[-1] * size + size - 1}); another "
-                "process published on its key" for a, ks in sorted(conflicts.items()) if ks]
+        facts = RunFacts(
+            run_id=self.opts.run_id, wall_s=wall, local_agents=tuple(self._local_agents()),
+            results=self._results(), failed=tuple(self.failed),
+            events=tuple(e for c in self.children for e in c.events),
+            silent=tuple(self.silent), disk=tuple(self._disk_reasons()),
+            interrupted=self.interrupted, split=self.opts.agents is not None,
+            where_we_looked=where_we_looked(self.net, self.opts.run_id))
+        outcome = report(self.topo, facts)
+        for line in outcome.table:
+            show(line)
+        for line in outcome.warnings:
+            self._say(f"launcher: {line}")
+        document = dict(outcome.document)
+        if outcome.succeeded or outcome.status == "suspect":
+            estimate = self.opts.error_estimate() if self.opts.error_estimate else None
+            document.update(error_estimate=estimate, launcher_cpu_s=time.process_time(),
+                            startup_s=self._startup_s(), spawned_s=self.spawned_s)
+        self._write_json({"status": outcome.status, **document})
+        return outcome.code
 
     def _write_json(self, data: dict) -> None:
         if not self.opts.json_path:

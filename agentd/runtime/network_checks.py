@@ -129,19 +129,20 @@ def beyond_loopback(endpoint: str) -> bool:
         return True                     # a host name: may resolve anywhere
 
 
-def host_part(args: argparse.Namespace, topo: Topology) -> None:
-    """--host NAME: this host's agents and recording role from the [hosts] table."""
+def host_part(args: argparse.Namespace, topo: Topology) -> argparse.Namespace:
+    """--host NAME: the command line with this host's agents, recording role and endpoints
+    from the [hosts] table (a copy; `args` is left as given)."""
     if args.host is None:
         if args.keys:
             raise InputError("--keys: needs --host NAME (the certificate to use)")
-        return
+        return args
     if not HOST_PATTERN.match(args.host):
         raise InputError(f"--host: {args.host!r}: not a host name")
     if not topo.hosts:
         if args.agents is not None or args.expect_observer:
             raise InputError("--host: the file has no [hosts] table; without one, --host runs "
                              "every agent here")
-        return
+        return args
     spec = topo.host(args.host)
     if spec is None:
         raise InputError(f"{args.topology}: --host: no host {args.host!r} in [hosts] "
@@ -163,15 +164,17 @@ def host_part(args: argparse.Namespace, topo: Topology) -> None:
     if args.expect_observer:
         raise InputError("--expect-observer: not with --host (the [hosts] table says who "
                          "records)")
-    args.agents = ",".join(spec.agents) or "none"
-    args.expect_observer = recorder is not None and recorder != args.host
-    if spec.listen and not args.listen:
-        args.listen = [spec.listen]
+    listen = args.listen or ([spec.listen] if spec.listen else [])
     # Hubs link directly, each to every host before it in the table (a full mesh: the
     # access control trusts a link for its own host's keys only, so nothing is relayed).
+    connect = list(args.connect)
     for other in topo.hosts[:topo.hosts.index(spec)]:
-        if other.listen and other.listen not in args.connect:
-            args.connect.append(other.listen)
+        if other.listen and other.listen not in connect:
+            connect.append(other.listen)
+    return argparse.Namespace(**{**vars(args), "agents": ",".join(spec.agents) or "none",
+                                 "expect_observer": recorder is not None
+                                 and recorder != args.host,
+                                 "listen": listen, "connect": connect})
 
 
 def secure_network(args: argparse.Namespace, topo: Topology, net: NetworkOptions,

@@ -33,6 +33,7 @@ from agentd.core import telemetry_check
 from agentd.core.samples import TelemetryBatch, batch_count, column_keys
 from agentd.core.spec import Topology
 from agentd.formats import wire
+from agentd.runtime import faults
 from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.lifecycle import emit, run_process, say
 from agentd.runtime.presence import Presence, wait_until
@@ -65,6 +66,8 @@ class ObserverOptions:
     resume: bool = False         # a restarted observer: keep the segments written so far
     isolate: bool = False        # testing only: once all agents are seen, lose every link
                                  # (the session is replaced by one linked to nobody)
+    signal_at: tuple[tuple[int, str], ...] = ()   # testing only: (step, signal) to send self
+    gone_after_s: float = GONE_AFTER_S            # an agent absent this long has left
 
 
 @dataclass
@@ -101,6 +104,7 @@ class Observer:
         self._absent_since: dict[str, float] = {}  # agent -> monotonic time it went away
         self._last_join = 0.0
         self.rejoins = 0
+        self._signal_at = faults.SignalAt(opts.signal_at)
 
     def _accept(self, payload: bytes, key: str) -> TelemetryBatch | None:
         """A telemetry batch to record, or None: refused (malformed, or not a batch this
@@ -190,6 +194,8 @@ class Observer:
                         range(batch.first, batch.first + batch.count))
         for agent_id in {b.agent for b in batches}:
             self._confirm(agent_id)
+        if self._signal_at and batches:
+            self._signal_at(max(b.first + b.count - 1 for b in batches))
 
     def _confirm(self, agent_id: str) -> None:
         rec = self.agents[agent_id]
@@ -363,7 +369,8 @@ class Observer:
         # Until every agent is recorded completely or has gone away for good: absent for
         # longer than a Zenoh lease (a pause of ours, or of the network, looks like a
         # departure of everybody until the links are back).
-        await self._until(lambda: all(r.confirmed or self._absent_for(a) > GONE_AFTER_S
+        gone = self.opts.gone_after_s
+        await self._until(lambda: all(r.confirmed or self._absent_for(a) > gone
                                       for a, r in self.agents.items()), float("inf"))
         # Keep `recorded` tokens up until the agents have seen them and left.
         await self._until(lambda: not set(alive) & self.presence.present,

@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import json
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import zenoh
 
@@ -59,6 +59,16 @@ class NetworkOptions:
         if not self.gossip:
             args += ["--zenoh-gossip", "off"]
         return args
+
+
+def with_lease(options: NetworkOptions, lease_s: float) -> NetworkOptions:
+    """The same options with a Zenoh link lease of `lease_s` (Zenoh's default is 10 s, with
+    4 keep-alives per lease): a peer silent this long is dropped. Only tests shorten it, so
+    that a pause "past the lease" takes seconds, not tens of seconds."""
+    tuning = {**json.loads(options.tuning or "{}"),
+              "transport/link/tx/lease": round(lease_s * 1000),
+              "transport/link/tx/keep_alive": 4}
+    return replace(options, tuning=json.dumps(tuning))
 
 
 def build(options: NetworkOptions) -> zenoh.Config:

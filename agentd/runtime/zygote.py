@@ -4,19 +4,20 @@ skips the interpreter start and the imports, most of a child's start-up cost.
 The launcher starts one zygote (`python -m agentd.runtime.zygote FD PADDING`) per run,
 connected by an unnamed socket pair (no path: nobody else can reach it). The zygote imports
 what a child needs but opens no Zenoh session and starts no thread, so a fork of it is a
-clean, single-threaded copy. Per request (argv, environment, and the child's stdout and
-stderr pipes as file descriptors) it forks twice: the grandchild is re-parented to the
+clean, single-threaded copy. Per request (a ChildSpec, the environment, and the child's stdout
+and stderr pipes as file descriptors) it forks twice: the grandchild is re-parented to the
 launcher (a child subreaper), becomes a session leader, takes the pipes as fds 1 and 2,
-shows `python -m agentd ARGV` as its command line (written over the zygote's PADDING) and
-runs `agentd.runtime.cli.main(argv)`, exactly as `python -m agentd ARGV` would. So every
+shows the spec's exec command line (written over the zygote's PADDING) and runs
+`agentd.runtime.child.run_child(spec)`, exactly as that command line would. So every
 child is the launcher's own child, as with exec: the launcher waits for it, and it gets the
 parent-death signal when the launcher dies; the zygote is needed only to start children.
 It exits when the launcher closes the socket or dies. `launch --spawn exec` starts
 children the plain way.
 
-Before each fork the zygote loads the request's topology file (`cli.preload`: no thread,
-no session, no output), so every child inherits the validated file instead of parsing it
-again (formats.topology keeps the last one it loaded and hands it out for the same bytes).
+Before each fork the zygote loads the spec's topology (no thread, no session, no output),
+so every child inherits the validated file instead of parsing it again; it keeps the last
+one and loads again only when the file's bytes or the spec's overrides differ. A file it
+cannot load is left to the child to report.
 """
 
 from __future__ import annotations
@@ -29,14 +30,39 @@ import sys
 import time
 import traceback
 
+from agentd.core.spec import Topology
 from agentd.runtime import lifecycle
+from agentd.runtime.child import ChildSpec, decode, load_topology
 from agentd.runtime.zygote_client import MAX_REQUEST, REPARENT_WAIT_S
 
 # -- the zygote process -------------------------------------------------------------------
 
+class TopologyCache:
+    """The topology of the last spec, loaded again only if the file or the overrides
+    changed (a restarted child after the file was edited gets the new one, or its error)."""
+
+    def __init__(self) -> None:
+        self._key: tuple | None = None
+        self._topo: Topology | None = None
+
+    def get(self, spec: ChildSpec) -> Topology | None:
+        try:
+            with open(spec.topology, "rb") as fh:
+                key = (spec.topology, fh.read(), spec.sets, spec.changes, spec.limits)
+        except OSError:
+            return None
+        if key != self._key:
+            self._key, self._topo = key, None
+            try:
+                self._topo = load_topology(spec)
+            except Exception:                # the child reports it, one line per problem
+                self._key = None
+        return self._topo
+
+
 def serve(sock: socket.socket) -> None:
     """Fork a child per request until the launcher closes its end."""
-    from agentd.runtime.cli import preload
+    topologies = TopologyCache()
     while True:
         try:
             data, fds, _, _ = socket.recv_fds(sock, MAX_REQUEST, 2)
@@ -49,8 +75,16 @@ def serve(sock: socket.socket) -> None:
                 os.close(fd)
             sock.send(b'{"error": "a request needs two file descriptors"}')
             continue
-        request = json.loads(data)
-        preload(request["argv"])            # the topology, parsed once for every child
+        try:
+            request = json.loads(data)
+            spec = decode(request["spec"])
+            env = dict(request["env"])
+        except (ValueError, KeyError, TypeError) as exc:
+            for fd in fds:
+                os.close(fd)
+            sock.send(json.dumps({"error": f"bad request: {exc}"}).encode())
+            continue
+        topo = topologies.get(spec)         # parsed once for every child
         pid_r, pid_w = os.pipe()
         try:
             middle = os.fork()
@@ -66,7 +100,7 @@ def serve(sock: socket.socket) -> None:
                 child = os.fork()
                 if child == 0:
                     os.close(pid_w)
-                    _child(sock, fds, request["argv"], request["env"], me)
+                    _child(sock, fds, spec, topo, env, me)
                 os.write(pid_w, str(child).encode())
             finally:
                 os._exit(0)
@@ -80,9 +114,9 @@ def serve(sock: socket.socket) -> None:
                   .encode())
 
 
-def _child(sock: socket.socket, fds: list[int], argv: list[str], env: dict[str, str],
-           middle: int) -> None:
-    """In the grandchild: become `python -m agentd ARGV`, a child of the launcher; never
+def _child(sock: socket.socket, fds: list[int], spec: ChildSpec, topo: Topology | None,
+           env: dict[str, str], middle: int) -> None:
+    """In the grandchild: become the spec's child process, a child of the launcher; never
     returns."""
     code = 1
     try:
@@ -99,10 +133,11 @@ def _child(sock: socket.socket, fds: list[int], argv: list[str], env: dict[str, 
             os.close(fd)
         os.environ.clear()
         os.environ.update(env)
-        set_title([sys.executable, "-m", "agentd", *argv])
-        sys.argv = [sys.argv[0], *argv]
-        from agentd.runtime.cli import main
-        code = main(argv)
+        argv = spec.argv()
+        set_title(argv)
+        sys.argv = [sys.argv[0], *argv[3:]]
+        from agentd.runtime.child import run_child
+        code = run_child(spec, topo)
     except SystemExit as exc:
         code = exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 1)
         if isinstance(exc.code, str):
@@ -142,11 +177,9 @@ def main() -> None:
     set_title([sys.executable, "-m", "agentd.runtime.zygote"])
     # What every child imports, once here instead of once per child.
     import agentd.runtime.agent
-    import agentd.runtime.cli  # noqa: F401
+    import agentd.runtime.observer  # noqa: F401
     serve(sock)
 
-
-# -- the launcher's side ------------------------------------------------------------------
 
 if __name__ == "__main__":
     try:

@@ -1,7 +1,6 @@
-"""The launcher's side of the zygote (agentd.runtime.zygote): start it, ask it to fork a
-child, and hold the forked child as a process. The zygote's server side imports the
-command line to run children; this side imports neither, so the launcher does not import
-what its children run."""
+"""The launcher's side of the zygote (agentd.runtime.zygote): start it, ask it to fork the
+child of a ChildSpec, and hold the forked child as a process. The zygote's server side
+imports what children run; this side does not, so neither does the launcher."""
 
 from __future__ import annotations
 
@@ -14,6 +13,7 @@ import socket
 import sys
 
 from agentd.runtime import lifecycle
+from agentd.runtime.child import ChildSpec, encode
 
 MAX_REQUEST = 1 << 20
 TITLE_ROOM = 8192            # bytes of command line a forked child can show
@@ -81,15 +81,15 @@ class Zygote:
         ours.setblocking(False)
         return cls(proc, ours)
 
-    async def spawn(self, argv: list[str], env: dict[str, str]) -> ForkedProcess:
-        """Fork `python -m agentd ARGV` with this environment, stdout and stderr piped."""
+    async def spawn(self, spec: ChildSpec, env: dict[str, str]) -> ForkedProcess:
+        """Fork the child of this spec with this environment, stdout and stderr piped."""
         loop = asyncio.get_running_loop()
         async with self._lock:
             out_r, out_w = os.pipe()
             err_r, err_w = os.pipe()
             try:
-                socket.send_fds(self._sock, [json.dumps({"argv": argv, "env": env}).encode()],
-                                [out_w, err_w])
+                request = json.dumps({"spec": encode(spec), "env": env}).encode()
+                socket.send_fds(self._sock, [request], [out_w, err_w])
                 try:
                     reply = await asyncio.wait_for(loop.sock_recv(self._sock, 4096),
                                                    SPAWN_TIMEOUT_S)
