@@ -152,6 +152,42 @@ def processes(text: str, parent: int | None = None) -> list[int]:
     return found
 
 
+def stopped(text: str = "", parent: int | None = None) -> list[int]:
+    """Stopped processes (state T) whose command line contains `text`, optionally only the
+    children of `parent` (conftest.processes leaves them out)."""
+    found = []
+    for pid in filter(str.isdigit, os.listdir("/proc")):
+        try:
+            stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+            cmdline = Path(f"/proc/{pid}/cmdline").read_bytes().decode(errors="replace")
+        except OSError:
+            continue
+        if stat[0] == "T" and text in cmdline and (parent is None or int(stat[1]) == parent):
+            found.append(int(pid))
+    return found
+
+
+def continue_after(proc: subprocess.Popen, marker: str, pause_s: float,
+                   timeout: float = 300) -> str:
+    """A launch whose child `marker` stops itself (--test-signal ...=STOP): wait for it to
+    stop, continue it `pause_s` later, and return the launcher's stderr once it ends
+    (killed if anything goes wrong)."""
+    import signal
+    try:
+        paused, deadline = None, time.monotonic() + 60
+        while paused is None and time.monotonic() < deadline and proc.poll() is None:
+            paused = next(iter(stopped(marker, proc.pid)), None)
+            time.sleep(0.01)
+        assert paused, f"{marker!r} did not stop itself"
+        time.sleep(pause_s)
+        os.kill(paused, signal.SIGCONT)
+        return proc.communicate(timeout=timeout)[1]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+
+
 def wait_until_alive(session, key: str, stop=None, timeout: float = 60) -> None:
     """Poll a liveliness token until it is present (a test's own Zenoh session)."""
     deadline = time.monotonic() + timeout

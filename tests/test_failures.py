@@ -30,6 +30,7 @@ from conftest import (
     SECOND,
     agentd,
     assert_every_step_recorded,
+    continue_after,
     launch,
     launch_alongside,
     processes,
@@ -145,38 +146,12 @@ def test_an_observer_paused_past_the_zenoh_lease_completes_the_recording(tmp_pat
                              "--test-signal", "observer@1000=STOP",
                              "--record", str(rec), "--json", str(out), "--quiet"],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    try:
-        observer, deadline = None, time.monotonic() + 60
-        while observer is None and time.monotonic() < deadline and proc.poll() is None:
-            observer = next((p for p in stopped_children(proc.pid) if "\0observer\0" in
-                             Path(f"/proc/{p}/cmdline").read_text()), None)
-            time.sleep(0.02)
-        assert observer, "the observer did not stop itself"
-        time.sleep(2 * lease)
-        os.kill(observer, signal.SIGCONT)
-        _, err = proc.communicate(timeout=300)
-    finally:
-        if proc.poll() is None:
-            proc.kill()
-            proc.wait()
+    err = continue_after(proc, "\0observer\0", 2 * lease)
     assert proc.returncode == ExitCode.NOT_REACHED, err      # t = 40: not yet at consensus
     data = json.loads(out.read_text())
     assert data["observer"]["missing_batches"] == {}, data["observer"]
     assert data["observer"]["requests"] > 0                   # it did have to ask again
     assert_equals_reference(data, topo, rec)
-
-
-def stopped_children(parent: int) -> list[int]:
-    """The children of `parent` in the stopped state (T)."""
-    found = []
-    for pid in filter(str.isdigit, os.listdir("/proc")):
-        try:
-            stat = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-        except OSError:
-            continue
-        if stat[0] == "T" and int(stat[1]) == parent:
-            found.append(int(pid))
-    return found
 
 
 @pytest.mark.slow

@@ -28,6 +28,8 @@ def test_auto_is_split_for_a_peer_mesh_and_none_above_it(monkeypatch):
     assert placement.resolve("auto", 16, 16) == "split"
     assert placement.resolve("auto", 17, 16) == "none"
     assert placement.resolve("spread", 64, 16) == "spread"
+    assert placement.resolve("auto", 5, 16, realtime=True) == "none"   # drivers wake at once
+    assert placement.resolve("split", 5, 16, realtime=True) == "split"
     monkeypatch.setattr(placement, "_cpus", lambda: [3])
     assert placement.resolve("auto", 4, 16) == "none"       # one CPU: nothing to split
 

@@ -50,6 +50,7 @@ class SampledNode:
         self.weights = tuple(w for _, w in in_neighbours)
         self.plant, self.law = spec.plant, spec.law
         self.split = spec.plant.state_size
+        self.output_size = len(spec.plant.outputs)
         self.y = [*spec.state0, *spec.law.initial_state()]
         self.p, self.dt = settings.period_steps, settings.dt
         self.period = self.p * self.dt
@@ -66,6 +67,9 @@ class SampledNode:
         self._batch_first, self._batch_size = 0, telemetry_batch
         self._batches: list[TelemetryBatch] = []
         self.dropped = 0
+        self.drop_reasons: dict[str, int] = {}
+        self.skipped = 0                               # ticks held, not computed
+        self._last: tuple | None = None                # own, nbrs, u, signals of the last
 
     # -- the tick ----------------------------------------------------------------------
     @property
@@ -88,6 +92,8 @@ class SampledNode:
         if sender not in self._pending or stamp <= self._held[sender][0]:
             self.dropped += 1                          # unknown, or older than one used
             return
+        if stamp >= self.final_tick:       # usable at the earliest after the last tick:
+            return                         # never used, whether or not it arrives in time
         stats = self.stats[sender]
         stats.received += 1
         usable = self.links[sender].usable_at(stamp)
@@ -102,32 +108,40 @@ class SampledNode:
         if len(pending) < 4096:                        # bounded whatever a peer sends
             pending[stamp] = (usable, tuple(output))
 
-    def step(self) -> None:
+    def step(self, skip: bool = False) -> None:
         """Tick k: the newest usable samples, u_k, the period integrated; k + 1. At the
-        final tick only the last sample is logged."""
+        final tick only the last sample is logged. `skip`: the controller missed this
+        tick (a real-time agent that overran its period): u, the samples and the signals
+        of its last tick are held one period more (the plant runs on regardless)."""
         k = self.tick
-        nbrs = []
-        for j in self.neighbours:
-            pending, (stamp, value) = self._pending[j], self._held[j]
-            for s in sorted(s for s, (at, _) in pending.items() if at <= k):
-                if s > stamp:
-                    stamp, value = s, pending[s][1]
-                del pending[s]
-            self._held[j] = (stamp, value)
-            age = k - stamp if stamp >= 0 else -1
-            ages = self.stats[j].ages
-            ages[age] = ages.get(age, 0) + 1
-            nbrs.append(value)
-        own = self.sample()[1]
         t = k * self.period
         step0 = k * self.p
         law, plant, split = self.law, self.plant, self.split
-        try:
-            _, u, signals = law.derivative(t, self.y[split:], own, nbrs, self.weights, MATH)
-        except LAW_ERRORS:
-            raise self._non_finite() from None
-        except Exception as exc:
-            raise LawFailed(step0, t, exc) from None
+        if skip and self._last is not None:
+            own, nbrs, u, signals = self._last
+            self.skipped += 1
+        else:
+            nbrs = []
+            for j in self.neighbours:
+                pending, (stamp, value) = self._pending[j], self._held[j]
+                for s in sorted(s for s, (at, _) in pending.items() if at <= k):
+                    if s > stamp:
+                        stamp, value = s, pending[s][1]
+                    del pending[s]
+                self._held[j] = (stamp, value)
+                age = k - stamp if stamp >= 0 else -1
+                ages = self.stats[j].ages
+                ages[age] = ages.get(age, 0) + 1
+                nbrs.append(value)
+            own = self.sample()[1]
+            try:
+                _, u, signals = law.derivative(t, self.y[split:], own, nbrs, self.weights,
+                                               MATH)
+            except LAW_ERRORS:
+                raise self._non_finite() from None
+            except Exception as exc:
+                raise LawFailed(step0, t, exc) from None
+            self._last = (own, nbrs, u, signals)
         if k == self.final_tick:
             self.tick += 1
             self._log(t, self.y, signals, final=True)
@@ -167,6 +181,23 @@ class SampledNode:
             batch = self.log.cut(self.id, self._batch_first, final, self.dropped)
             self._batch_first += batch.count
             self._batches.append(batch)
+
+    def failed_batch(self, reason: str) -> TelemetryBatch:
+        """The samples since the last batch, cut as the agent's last batch with the reason
+        it failed, so the recording goes up to the failure and marks it."""
+        batch = self.log.cut(self.id, self._batch_first, False, self.dropped)
+        batch.failure = reason
+        return batch
+
+    def served(self, tag: int) -> None:
+        """A sampled node keeps no window: a lost sample is lost (the next one replaces
+        it)."""
+        return None
+
+    @property
+    def steps(self) -> int:
+        """RK4 steps integrated so far."""
+        return min(self.tick, self.final_tick) * self.p
 
     def take_batches(self) -> list[TelemetryBatch]:
         out, self._batches = self._batches, []

@@ -109,3 +109,27 @@ def _speed_label(summary: dict) -> str:
     names, point = summary["outputs"], summary["predicted_outputs"]
     zero = all(p == 0.0 for n, p in zip(names, point, strict=True) if _is_velocity(n))
     return "max|v_i|" if zero else "max|v_i - predicted|"
+
+
+def format_links(links: dict[str, dict], period: float) -> str:
+    """A realtime run's links: samples lost and late, and the age of the samples used."""
+    rows = [f"{'link':>10} {'lost':>8} {'late':>6} {'age p50':>8} {'age p99':>8} "
+            f"{'age max':>8}  (ticks of {period:g} s)"]
+    for name, r in links.items():
+        rows.append(f"{name:>10} {r['lost']:>8} {r['late']:>6} {r['age_p50']!s:>8} "
+                    f"{r['age_p99']!s:>8} {r['age_max']!s:>8}")
+    return "\n".join(rows)
+
+
+def format_deadlines(agents: dict[str, dict]) -> str:
+    """A realtime run's agents: how late they woke, how long a tick took, ticks missed."""
+    rows = [f"{'agent':>6} {'late p50 ms':>12} {'late p99 ms':>12} {'late max ms':>12} "
+            f"{'tick p99 ms':>12} {'missed':>7}"]
+
+    def ms(value: float | None) -> str:
+        return "-" if value is None else f"{1e3 * value:.3f}"
+    for i, r in agents.items():
+        rows.append(f"{i:>6} {ms(r['lateness_p50_s']):>12} {ms(r['lateness_p99_s']):>12} "
+                    f"{ms(r['lateness_max_s']):>12} {ms(r['compute_p99_s']):>12} "
+                    f"{r['skipped']:>7}")
+    return "\n".join(rows)

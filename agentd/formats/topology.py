@@ -508,6 +508,10 @@ def _settings(c: _Checker, run: dict) -> tuple[RunSettings | None, Deployment]:
         c.fail("[run]", "run.period", f"must be a whole number of steps dt={dt!r}, got "
                                       f"{period!r}")
         return None, Deployment()
+    if execution == "realtime" and restart != "never":
+        c.fail("[run]", "run.restart", 'restarts need execution = "lockstep" (a sampled agent '
+                                       "keeps no checkpoints)")
+        return None, Deployment()
     settings = RunSettings(order or 1, dt, t_end, tol, coupling, execution, period_steps)
     deployment = Deployment(batch, every, restart, most)
     settings = _check_grid(c, settings, deployment, "[run]")

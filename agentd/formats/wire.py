@@ -119,6 +119,12 @@ def alive_key(run: str, agent: str) -> str:
     return f"agentd/{run}/alive/agent/{agent}"
 
 
+def start_key(run: str) -> str:
+    """A realtime run's start time, put by the launcher once every agent is at its barrier:
+    `{"t0": seconds since the epoch}`, when tick 0 is due."""
+    return f"agentd/{run}/start"
+
+
 def observer_alive_key(run: str) -> str:
     return f"agentd/{run}/alive/observer"
 

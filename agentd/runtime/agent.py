@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import queue
 import resource
 import shutil
@@ -31,8 +32,10 @@ import zenoh
 
 from agentd.core.closed_loop import NonFiniteState
 from agentd.core.node import AgentNode, build_node
+from agentd.core.sampled import SampledNode, build_sampled_node
 from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
+from agentd.core.twin import link_report
 from agentd.formats import checkpoint, wire
 from agentd.runtime import faults
 from agentd.runtime.exit_codes import ExitCode
@@ -42,6 +45,7 @@ from agentd.runtime.pacing import Pacer
 from agentd.runtime.patience import Patience
 from agentd.runtime.placement import express_stages
 from agentd.runtime.presence import Presence
+from agentd.runtime.realtime import RealtimeDriver
 from agentd.runtime.served import BatchHistory, serve_queries
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
@@ -55,6 +59,7 @@ RECOVERY_HALF_LIFE_S = 5.0
 WATCH_TICK_S = 0.02          # control-plane tick while queries come in (and the shortest)
 FAILURE_SEND_S = 0.1          # a failed agent's last batch: time to leave before the close
 IDLE_TICK_S = 0.1            # the longest: progress, stalls, departures; nudges when due
+DEADLINE_WARN_S = 2.0         # realtime: missed ticks are said at most this often
 
 
 class StartTimeout(RuntimeError):
@@ -87,7 +92,9 @@ class Agent:
     def __init__(self, topo: Topology, agent_id: str, opts: AgentOptions,
                  net: NetworkOptions) -> None:
         self.topo, self.id, self.opts, self.net = topo, agent_id, opts, net
-        self.node: AgentNode = build_node(topo, agent_id)
+        self.realtime = topo.settings.execution == "realtime"
+        self.node: AgentNode | SampledNode = (build_sampled_node(topo, agent_id)
+                                              if self.realtime else build_node(topo, agent_id))
         self.in_nbrs = self.node.neighbours
         self.out_nbrs = topo.graph.out_neighbours(agent_id)
         spill = (checkpoint.agent_dir(opts.run_dir, agent_id) / "telemetry.spill"
@@ -95,13 +102,19 @@ class Agent:
         self.history = BatchHistory(lambda k: wire.batch_key(opts.run_id, agent_id, k),
                                     spill=spill, on_spill_error=self._spill_failed)
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
-        self.driver = LockstepDriver(
-            self.node, opts.run_id,
-            pacer=Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None,
-            checkpoint_every=topo.deployment.checkpoint_every if opts.run_dir else 0,
-            checkpoint=self._checkpoints.put, publish_batches=self._publish_batches,
-            discarder=faults.Discarder(opts.drop_fraction, agent_id),
-            publish_pause=opts.publish_pause)
+        if self.realtime:
+            self.driver: LockstepDriver | RealtimeDriver = RealtimeDriver(
+                self.node, put=lambda payload: None, rings={},
+                publish_batches=self._publish_batches, period=topo.settings.period)
+            self.discarded = 0
+        else:
+            self.driver = LockstepDriver(
+                self.node, opts.run_id,
+                pacer=Pacer(topo.settings.dt, opts.pace) if opts.pace > 0 else None,
+                checkpoint_every=topo.deployment.checkpoint_every if opts.run_dir else 0,
+                checkpoint=self._checkpoints.put, publish_batches=self._publish_batches,
+                discarder=faults.Discarder(opts.drop_fraction, agent_id),
+                publish_pause=opts.publish_pause)
         self._signal_at = faults.SignalAt(opts.signal_at)
         self.resumed_from: int | None = None
         self._next_beat = 0.0
@@ -131,8 +144,14 @@ class Agent:
         self.history_q = self.session.declare_queryable(
             wire.history_key(run, me) + "/**", zenoh.handlers.RingChannel(64))
         declared += [self.stage_pub, self.telemetry_pub, self.window_q, self.history_q]
-        self.driver.attach(self.session, self._rings, self.stage_pub.put, self.window_q,
-                           self._window_replies)
+        if self.realtime:
+            self.driver.put, self.driver.rings = self.stage_pub.put, self._rings
+            self.start_sub = self.session.declare_subscriber(
+                wire.start_key(run), zenoh.handlers.RingChannel(4))
+            declared.append(self.start_sub)
+        else:
+            self.driver.attach(self.session, self._rings, self.stage_pub.put, self.window_q,
+                               self._window_replies)
         keys = [wire.alive_key(run, j) for j in self.in_nbrs]
         keys += [wire.alive_key(run, j) for j in self.out_nbrs]
         keys += [wire.done_key(run, j) for j in self.out_nbrs]
@@ -172,9 +191,12 @@ class Agent:
         now = time.monotonic()
         if now >= self._next_beat:               # the launcher's sign of life, every phase
             self._next_beat = now + self.opts.progress_interval
-            emit("progress", id=self.id, step=self.node.step,
+            emit("progress", id=self.id, step=self._step_now(),
                  steps=self.topo.settings.n_steps)
         return answered
+
+    def _step_now(self) -> int:
+        return self.node.steps if self.realtime else self.node.step
 
     def _window_replies(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
         first, count = wire.window_request(query.parameters)
@@ -228,7 +250,7 @@ class Agent:
             self.history.add(batch.first // self.topo.deployment.telemetry_batch, payload)
             self.telemetry_pub.put(payload)
         if self._signal_at:
-            self._signal_at(self.node.step)
+            self._signal_at(self._step_now())
 
     def _write_checkpoints(self) -> None:
         """Checkpoint writer (its own thread): snapshots from the lockstep, to disk. A write
@@ -321,16 +343,47 @@ class Agent:
             else:
                 delay = IDLE_TICK_S
 
+    async def _watch_realtime(self) -> None:
+        """Progress, departures and missed deadlines, said on stderr while it runs."""
+        said, skipped = 0.0, 0
+        loop = asyncio.get_running_loop()
+        while True:
+            await asyncio.sleep(IDLE_TICK_S)
+            self._serve()
+            self.presence.poll()
+            now = loop.time()
+            missed = self.driver.deadlines.skipped - skipped
+            if missed and now - said >= DEADLINE_WARN_S:
+                said, skipped = now, self.driver.deadlines.skipped
+                say(f"agent {self.id}: missed {missed} tick(s) of {self.topo.settings.period:g} "
+                    f"s (held u instead); {skipped} in all")
+
+    async def _await_start(self) -> None:
+        """A realtime run: the launcher's start time (tick 0) on this host's clock."""
+        deadline = time.monotonic() + self.opts.start_timeout
+        while (sample := self.start_sub.try_recv()) is None:
+            if time.monotonic() > deadline:
+                raise StartTimeout(f"agent {self.id}: no start time from the launcher within "
+                                   f"{self.opts.start_timeout:g} s (run {self.opts.run_id})")
+            self._serve()
+            await asyncio.sleep(0.005)
+        try:
+            t0 = float(json.loads(sample.payload.to_bytes())["t0"])
+        except (ValueError, KeyError, TypeError):
+            raise StartTimeout(f"agent {self.id}: a start message that is not one") from None
+        self.driver.t0 = time.monotonic() + (t0 - time.time())
+
     async def _integrate(self) -> None:
         self._running = True
         try:
             async with asyncio.TaskGroup() as tg:
-                watch = tg.create_task(self._watch())
+                watch = tg.create_task(self._watch_realtime() if self.realtime
+                                       else self._watch())
                 if self.opts.run_dir:
                     tg.create_task(run_thread(self._write_checkpoints, f"checkpoints-{self.id}",
                                               stop=lambda: self._checkpoints.put(None)))
                 try:
-                    await run_thread(self.driver.run, f"lockstep-{self.id}",
+                    await run_thread(self.driver.run, f"driver-{self.id}",
                                      stop=lambda: self._abort(NeighbourLost("stopped")))
                 finally:
                     watch.cancel()
@@ -371,6 +424,8 @@ class Agent:
                 # `at`: this host's monotonic clock, which the launcher shares; it may
                 # read this line late (at N = 64, seconds late while still spawning).
                 emit("started", id=self.id, barrier_s=t_start - t0, at=time.monotonic())
+                if self.realtime:
+                    await self._await_start()
                 await self._integrate()
                 t_run = time.perf_counter() - t_start
                 run_cpu = time.process_time() - cpu_start
@@ -396,16 +451,22 @@ class Agent:
         elif self.opts.run_dir:              # finished and recorded: nothing to resume
             shutil.rmtree(checkpoint.agent_dir(self.opts.run_dir, self.id), ignore_errors=True)
         node, driver = self.node, self.driver
-        emit("result", id=self.id, state=node.state, steps=node.integrator.step,
+        if self.realtime:
+            own = {"steps": node.steps, "recovered": 0, "discarded": 0,
+                   "realtime": {**driver.deadlines.report(self.topo.settings.period),
+                                "fifo_priority": driver.priority, "driver_cpu_s": driver.cpu,
+                                "links": link_report({self.id: node.stats})}}
+        else:
+            own = {"steps": node.integrator.step, "recovered": driver.recovery.recovered,
+                   "recovered_by_nudge": driver.recovered_by_nudge,
+                   "recovered_needlessly": driver.recovered_needlessly,
+                   "discarded": driver.discarder.count, "caught_up_wall": driver.caught_up_wall,
+                   "pace_reanchored": driver.pacer.reanchored if driver.pacer else None,
+                   "lockstep_cpu_s": driver.lockstep_cpu}
+        emit("result", id=self.id, state=node.state, **own,
              dropped=node.dropped, drop_reasons=node.drop_reasons,
-             recovered=driver.recovery.recovered,
-             recovered_by_nudge=driver.recovered_by_nudge,
-             recovered_needlessly=driver.recovered_needlessly,
-             discarded=driver.discarder.count,
-             resumed_from=self.resumed_from, caught_up_wall=driver.caught_up_wall,
-             pace_reanchored=driver.pacer.reanchored if driver.pacer else None,
-             run_s=t_run, run_cpu_s=run_cpu, lockstep_cpu_s=driver.lockstep_cpu,
-             peers_at_start=self.peers_at_start,
+             resumed_from=self.resumed_from,
+             run_s=t_run, run_cpu_s=run_cpu, peers_at_start=self.peers_at_start,
              cpu_s=time.process_time() - cpu0,
              rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024)
         return EXIT_OK if released else EXIT_END_TIMEOUT

@@ -433,6 +433,17 @@ def _agent_subset(args: argparse.Namespace, topo: Topology) -> tuple[str, ...] |
     return ids
 
 
+def _realtime_launch(args: argparse.Namespace) -> None:
+    """What a realtime launch does not do yet: one line each."""
+    unsupported = [("--agents", args.agents is not None), ("--host", args.host is not None),
+                   ("--expect-observer", args.expect_observer), ("--resume", args.resume),
+                   ("--pace", args.pace is not None)]
+    for flag, given in unsupported:
+        if given:
+            raise InputError(f"{args.topology}: {flag}: not with execution = \"realtime\" "
+                             "(a realtime run is one host's, and runs on the clock)")
+
+
 def cmd_keys(args: argparse.Namespace) -> int:
     from agentd.runtime import keys
     try:
@@ -454,9 +465,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
     from agentd.runtime import launcher
     topo = _topology(args)
     if topo.settings.execution == "realtime":
-        raise InputError(f"{args.topology}: run.execution: \"realtime\" runs as its simulated "
-                         "twin (`agentd simulate`); agent processes on their own clocks are "
-                         "not built yet")
+        _realtime_launch(args)
     _outputs(args, **{"--record": args.record, "--json": args.json})
     _check_pace(args, topo)
     args = host_part(args, topo)
@@ -497,7 +506,7 @@ def cmd_launch(args: argparse.Namespace) -> int:
 def cmd_simulate(args: argparse.Namespace) -> int:
     from agentd.core import reference
     from agentd.core.closed_loop import NonFiniteState
-    from agentd.core.summary import format_table, summarize
+    from agentd.core.summary import format_links, format_table, summarize
     topo = _topology(args)
     _outputs(args, **{"--record": args.record, "--json": args.json})
     if args.solver == "vectorised" and args.record:
@@ -538,16 +547,6 @@ def cmd_simulate(args: argparse.Namespace) -> int:
         final_state={i: results.final(topo.outputs, finals[i], y)
                      for i, y in traj.final_state.items()}))
     return ExitCode.OK if summary["reached"] else ExitCode.NOT_REACHED
-
-
-def format_links(links: dict[str, dict], period: float) -> str:
-    """The realtime summary: per link, samples lost and the age of the samples used."""
-    rows = [f"{'link':>10} {'lost':>8} {'late':>6} {'age p50':>8} {'age p99':>8} "
-            f"{'age max':>8}  (ticks of {period:g} s)"]
-    for name, r in links.items():
-        rows.append(f"{name:>10} {r['lost']:>8} {r['late']:>6} {r['age_p50']!s:>8} "
-                    f"{r['age_p99']!s:>8} {r['age_max']!s:>8}")
-    return "\n".join(rows)
 
 
 def _error_estimate(args: argparse.Namespace, topo: Topology, traj=None) -> dict | None:

@@ -19,7 +19,7 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from agentd.core.spec import Topology
-from agentd.core.summary import format_table, summarize
+from agentd.core.summary import format_deadlines, format_links, format_table, summarize
 from agentd.formats import results as results_doc
 from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.placement import MESH_LIMIT, sparse_links
@@ -187,6 +187,14 @@ def report(topo: Topology, facts: RunFacts) -> Report:
         table += [f"  agent {i}: final state {results[i]['state'][:2]}" for i in local]
     table.append(f"wall time {facts.wall_s:.2f} s for {len(local)} agent processes, run id "
                  f"{facts.run_id}")
+    realtime = None
+    if topo.settings.execution == "realtime":
+        deadlines = {i: {k: v for k, v in results[i]["realtime"].items() if k != "links"}
+                     for i in local if "realtime" in results[i]}
+        links = {name: r for i in local for name, r in
+                 results[i].get("realtime", {}).get("links", {}).items()}
+        realtime = {"period": topo.settings.period, "agents": deadlines, "links": links}
+        table += [format_deadlines(deadlines), format_links(links, topo.settings.period)]
     if observer:
         table.append(f"recorded {observer['scalars']} scalars to {observer['path']}")
     reached = summary is None or summary["reached"]
@@ -199,5 +207,6 @@ def report(topo: Topology, facts: RunFacts) -> Report:
                                         results[i]["state"] if i in results else None)
                    for i in finals}
     return Report(code, status, {**base, "summary": summary, "final_state": final_state,
-                                 "reasons": doubts, "warnings": list(facts.disk)},
+                                 "reasons": doubts, "warnings": list(facts.disk),
+                                 "realtime": realtime},
                   table=table, warnings=doubts)

@@ -71,6 +71,7 @@ HUNG_AFTER_S = 5.0            # restart policy: a child silent this long is kill
 SILENT_AFTER_S = 1.5          # a live child reports every 0.5 s: silent this long when the
                               # run fails, it is named as the likely cause (a stopped agent)
 RUN_ID_PROBE_S = 0.5          # LAN mode: how long to look for a run already using our id
+START_MARGIN_S = 0.2          # realtime: tick 0 this long after the last agent's barrier
 PRIVATE_DIR_PREFIX = "agentd-"   # Unix-socket links: <tmp>/agentd-<launcher pid>-<random>/
 
 
@@ -132,13 +133,15 @@ class Launcher:
         self._private_dir: str | None = None     # holds this run's Unix sockets (0700)
         self._zygote: Zygote | None = None       # forks the children (--spawn fork)
         self.spawned_s: float | None = None      # when every child had been started
+        self._started_realtime = False           # the start time has been put
 
     def _spec(self, role: str, link: str, **own: object) -> ChildSpec:
         return replace(self.opts.child, role=role, network=self.plan.of(link), **own)
 
     async def _start(self, spec: ChildSpec, index: int
                      ) -> asyncio.subprocess.Process | ForkedProcess:
-        placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT)
+        placement = resolve(self.opts.placement, self._process_count(), MESH_LIMIT,
+                            realtime=self.topo.settings.execution == "realtime")
         env = {**os.environ, PARENT_ENV: str(os.getpid()), **runtime_environment(),
                **child_environment(index, placement, role=spec.role,
                                    agents=len(self._local_agents()))}
@@ -174,6 +177,9 @@ class Launcher:
             else:
                 event["launcher_s"] = time.perf_counter() - self.t0   # when it arrived
                 child.events.append(event)
+                if event.get("event") == "started" and self.topo.settings.execution == \
+                        "realtime":
+                    self._start_realtime()
 
     async def _relay_stderr(self, child: Child) -> None:
         async for line in lines(child.proc.stderr):
@@ -280,6 +286,18 @@ class Launcher:
                     n for n, _ in self.failed):
                 self.failed.append((c.name, c.proc.returncode))
 
+    def _start_realtime(self) -> None:
+        """Once every agent is past its barrier: tick 0's time, START_MARGIN_S from now, to
+        every agent (wall-clock seconds; each turns it into its own monotonic clock)."""
+        started = {c.name for c in self.children
+                   if any(e.get("event") == "started" for e in c.events)}
+        if self._started_realtime or not all(f"agent {a}" in started
+                                             for a in self._local_agents()):
+            return
+        self._started_realtime = True
+        self.hub.put(wire.start_key(self.opts.run_id),
+                     json.dumps({"t0": time.time() + START_MARGIN_S}))
+
     def _say(self, text: str) -> None:
         say(text)            # a reader gone (`| head`) must not end the run or lose its JSON
 
@@ -332,7 +350,8 @@ class Launcher:
         self.plan = self._network_plan()
         lease = self.opts.child.faults.lease_s if self.opts.child else 0.0
         try:
-            hub = open_session(with_lease(self.plan.hub, lease) if lease else self.plan.hub)
+            hub = self.hub = open_session(with_lease(self.plan.hub, lease) if lease
+                                          else self.plan.hub)
         except Exception as exc:        # zenoh.ZError: e.g. an endpoint that cannot be bound
             self._remove_private_dir()
             self._say(f"launcher: cannot open the Zenoh hub: {exc}")

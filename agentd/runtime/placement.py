@@ -59,10 +59,15 @@ ONE_WORKER = ("(rx: (handover: app), net: (handover: app), acc: (handover: app),
               "app: (worker_threads: 1))")
 
 
-def resolve(placement: str, processes: int, mesh_limit: int) -> str:
-    """The placement `auto` stands for on this host (others unchanged)."""
+def resolve(placement: str, processes: int, mesh_limit: int, realtime: bool = False) -> str:
+    """The placement `auto` stands for on this host (others unchanged). A realtime run's
+    drivers all wake at each tick: on one half of the CPUs they queue behind each other
+    (tools/realtime_scaling.py: p99 lateness 1.6 ms for 4 agents on 2 cores, against 0.9 ms
+    with the kernel placing them), so `auto` is `none` there."""
     if placement != "auto":
         return placement
+    if realtime:
+        return "none"
     return "split" if processes <= mesh_limit and len(_cpus()) > 1 else "none"
 
 
