@@ -51,19 +51,24 @@ def test_a_realtime_run_without_late_samples_is_its_twin_bit_for_bit(tmp_path):
         pairs = recording.agent_columns(a.id)
         assert [k for k, _ in pairs] == [k for k in twin.samples[a.id].keys if k != "t"]
         for column, entity in pairs:
-            assert np.array_equal(recording.values(entity),
-                                  np.asarray(twin.samples[a.id].columns[column])), entity
+            got = recording.values(entity)
+            if column == "late":                     # the wake's, measured; the twin's 0
+                assert ((got >= 0) & (got < topo.settings.period)).all(), entity
+                continue
+            assert np.array_equal(got, np.asarray(twin.samples[a.id].columns[column])), entity
+        assert not recording.values(f"missed/{a.id}").any()
     assert "lost" in result.stdout and "age p99" in result.stdout     # the link table
 
 
 def test_a_paused_agent_misses_ticks_takes_late_samples_and_the_run_completes(tmp_path):
     """Agent 2 stops itself at step 50 (SIGSTOP, --test-signal) and is continued 0.3 s
     later: it holds u over the ticks it missed (no burst), takes the samples that came in
-    meanwhile as late, says so on stderr, and the run ends with both counted."""
-    out = tmp_path / "r.json"
+    meanwhile as late, says so on stderr, and the run ends with both counted; the recording
+    shows the missed ticks and the late wake."""
+    out, rec = tmp_path / "r.json", tmp_path / "paused.rrd"
     proc = subprocess.Popen(
         [sys.executable, "-m", "agentd", "launch", str(FIRST), *sets(*CASE1), "--quiet",
-         "--test-signal", "2@50=STOP", "--json", str(out)],
+         "--test-signal", "2@50=STOP", "--json", str(out), "--record", str(rec)],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     err = continue_after(proc, "\x00agent\x002\x00", 0.3)
     assert proc.returncode == ExitCode.NOT_REACHED, err
@@ -74,6 +79,12 @@ def test_a_paused_agent_misses_ticks_takes_late_samples_and_the_run_completes(tm
     assert second["links"]["3->2"]["late"] > 0, second["links"]
     assert "agent 2: missed" in err and "Traceback" not in err
     assert all(data["agents"][a]["realtime"]["skipped"] == 0 for a in ("1", "3", "4"))
+    recording = rrd.read(str(rec))                   # where: the missed ticks, in a row
+    missed = np.nonzero(recording.values("missed/2"))[0]
+    assert len(missed) == second["skipped"] and missed[0] >= 50
+    assert np.array_equal(missed, np.arange(missed[0], missed[0] + len(missed)))
+    late = recording.values("late/2")
+    assert late[missed[0]] >= 0.2                    # the wake that found them: 0.3 s late
 
 
 @pytest.mark.parametrize(("args", "needle"), [

@@ -78,3 +78,42 @@ def test_a_sweep_of_delay_and_loss_writes_the_table_and_the_plots(tmp_path):
             "final_error_map.png", "effort_map.png"} <= pictures
     again = agentd("sweep", FIRST, "--set", "network.delay=0.02,0.1", "-o", out)
     assert again.returncode == 2 and "exists (use --force" in again.stderr
+
+
+def test_a_sweep_with_launch_runs_each_point_as_agent_processes(tmp_path):
+    """--launch: two realtime points of case 1 as agent processes, one after the other;
+    their rows count the samples the links lost, as the launches reported them."""
+    out = tmp_path / "launched"
+    done = agentd("sweep", FIRST, "--set", "run.execution=realtime", "--set", "run.t_end=1",
+                  "--set", "network.loss=0,0.3", "--launch", "-o", out, timeout=300)
+    assert done.returncode == 0, done.stderr
+    with open(out / "sweep.csv") as fh:
+        rows = list(csv.DictReader(fh))
+    assert [r["network.loss"] for r in rows] == ["0", "0.3"]
+    assert int(rows[0]["lost"]) == 0 < int(rows[1]["lost"])
+    assert all(r["status"] == "not-reached" and float(r["effort"]) > 0 for r in rows)
+    assert not list(out.glob("agentd-sweep-*"))              # its work files are gone
+
+
+def test_a_sweep_on_a_local_dask_cluster_gives_the_pools_rows(tmp_path, monkeypatch):
+    """--dask ADDRESS: the points on a Dask distributed cluster (here two worker processes
+    on 127.0.0.1, no dashboard), the same rows as the local pool computes."""
+    distributed = pytest.importorskip("distributed")
+    grid_sets = ["run.execution=realtime", "run.t_end=2", "network.delay=0.02,0.1"]
+    with distributed.LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                                  host="127.0.0.1", dashboard_address=None) as cluster:
+        on_dask = agentd("sweep", FIRST, *(a for s in grid_sets for a in ("--set", s)),
+                         "--dask", cluster.scheduler_address, "-o", tmp_path / "dask",
+                         timeout=300)
+    assert on_dask.returncode == 0, on_dask.stderr
+    local = agentd("sweep", FIRST, *(a for s in grid_sets for a in ("--set", s)),
+                   "-o", tmp_path / "local", timeout=300)
+    assert local.returncode == 0, local.stderr
+    assert (tmp_path / "dask" / "sweep.csv").read_text() == \
+        (tmp_path / "local" / "sweep.csv").read_text()
+    from agentd.runtime import sweep
+    monkeypatch.setattr(sweep, "DASK_CONNECT_S", 1.0)
+    nobody = in_process("sweep", FIRST, "--set", "network.delay=0.02,0.1", "--set",
+                        "run.execution=realtime", "--dask", "tcp://127.0.0.1:9", "-o",
+                        tmp_path / "none")
+    assert nobody.returncode == 2 and "--dask tcp://127.0.0.1:9: no scheduler" in nobody.stderr

@@ -21,7 +21,7 @@ from dataclasses import dataclass, field
 from agentd.core import rk4
 from agentd.core.closed_loop import LAW_ERRORS, LawFailed, NonFiniteState, _all_finite
 from agentd.core.impairments import Link, NetworkModel
-from agentd.core.model import MATH
+from agentd.core.model import MATH, Series
 from agentd.core.samples import SampleLog, TelemetryBatch
 from agentd.core.spec import AgentSpec, RunSettings
 
@@ -36,6 +36,15 @@ class LinkStats:
     late_ticks: int = 0        # ... by how many ticks in all
     ages: dict[int, int] = field(default_factory=dict)   # k - stamp of the sample used:
     # how many ticks (-1: none usable yet, the initial output stood in)
+
+
+def realtime_series(in_degree: int) -> tuple[Series, ...]:
+    """What a sampled agent records beside its plant and law, per RK4 step: how late its
+    controller woke for the tick [s] (0 in the twin), whether the tick was missed (1: u held),
+    and the age in ticks of each in-neighbour's sample in use (-1: its initial output)."""
+    return (Series("late", "late", "wake lateness [s]"),
+            Series("missed", "missed", "tick missed"),
+            Series("age", "age", "sample age [ticks]", size=max(in_degree, 1)))
 
 
 class SampledNode:
@@ -67,6 +76,10 @@ class SampledNode:
         self._batch_first, self._batch_size = 0, telemetry_batch
         self._batches: list[TelemetryBatch] = []
         self.dropped = 0
+        self.tick_late = 0.0                           # set by a real-time driver per tick
+        self._deadline_columns = bool(spec.extra)      # realtime_series recorded
+        self._ages = [-1.0] * max(len(self.neighbours), 1)
+        self._missed = 0.0
         self.drop_reasons: dict[str, int] = {}
         self.skipped = 0                               # ticks held, not computed
         self._last: tuple | None = None                # own, nbrs, u, signals of the last
@@ -117,6 +130,7 @@ class SampledNode:
         t = k * self.period
         step0 = k * self.p
         law, plant, split = self.law, self.plant, self.split
+        self._missed = 1.0 if skip and self._last is not None else 0.0
         if skip and self._last is not None:
             own, nbrs, u, signals = self._last
             self.skipped += 1
@@ -132,6 +146,7 @@ class SampledNode:
                 age = k - stamp if stamp >= 0 else -1
                 ages = self.stats[j].ages
                 ages[age] = ages.get(age, 0) + 1
+                self._ages[len(nbrs)] = float(age)
                 nbrs.append(value)
             own = self.sample()[1]
             try:
@@ -176,6 +191,8 @@ class SampledNode:
     def _log(self, t: float, y: Sequence[float], signals: Sequence[float],
              final: bool = False) -> None:
         """One sample; a telemetry batch every telemetry_batch samples, and the last."""
+        if self._deadline_columns:
+            signals = [*signals, self.tick_late, self._missed, *self._ages]
         self.log.append(t, y, signals)
         if final or len(self.log) == self._batch_size:
             batch = self.log.cut(self.id, self._batch_first, final, self.dropped)

@@ -33,6 +33,8 @@ class AgentSpec:
     law: Law                    # built from the plant's Interface, never its parameters
     plant_name: ModelName = ModelName("nonlinear")
     law_name: ModelName = ModelName("psillakis")
+    extra: tuple[Series, ...] = ()  # recorded beside the plant's and law's: a realtime
+    # run's deadlines (agentd.core.sampled.realtime_series)
 
     @property
     def output0(self) -> tuple[float, ...]:
@@ -45,7 +47,7 @@ class AgentSpec:
     @property
     def series(self) -> tuple[Series, ...]:
         """Every recorded per-step series, in sample order."""
-        return series_of(self.plant, self.law)
+        return (*series_of(self.plant, self.law), *self.extra)
 
 
 @dataclass(frozen=True)

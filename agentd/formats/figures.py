@@ -49,6 +49,9 @@ KNOWN = {
     "u": ("inputs", "control inputs $u_i(t)$", "$u_i$"),
     "z": ("pi_errors", "PI consensus errors $z_i(t)$", "$z_i$"),
     "s": ("filtered_errors", "filtered errors $s_i(t)$", "$s_i$"),
+    "late": ("wake_lateness", "realtime: how late each controller woke [s]", "lateness [s]"),
+    "missed": ("missed_ticks", "realtime: ticks missed (u held)", "missed"),
+    "age": ("sample_age", "realtime: age of the neighbours' samples in use [ticks]", "ticks"),
 }
 NOTED = ("N_zeta", "u")    # panels whose legends show the plant's notes (sign b_i)
 ERROR = ("consensus_error", r"consensus error $|x_i(t) - x^*(t)|$", r"$|x_i - x^*|$")

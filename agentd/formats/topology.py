@@ -23,6 +23,7 @@ from agentd.core.expr import ExpressionError, compile_expression, compile_vector
 from agentd.core.graph import Edge, Graph, unreachable_pairs
 from agentd.core.impairments import JITTERS, LOSS_MODELS, LinkModel, NetworkModel
 from agentd.core.model import MATH, validate
+from agentd.core.sampled import realtime_series
 from agentd.core.spec import (
     COUPLINGS,
     EXECUTIONS,
@@ -161,6 +162,13 @@ def load(path: str | Path, limits: Limits = DEFAULT_LIMITS, overrides: Sequence[
             raw = fh.read(limits.max_file_bytes + 1)
     except OSError as exc:
         raise TopologyError([f"{path}: cannot read: {exc.strerror}"]) from None
+    return from_bytes(raw, path, limits, overrides)
+
+
+def from_bytes(raw: bytes, path: str, limits: Limits = DEFAULT_LIMITS,
+               overrides: Sequence[str] = ()) -> Topology:
+    """`load` of a file's bytes already read (`path` names it in messages): what a sweep's
+    remote worker, which has no copy of the file, validates."""
     if len(raw) > limits.max_file_bytes:
         raise TopologyError([f"{path}: larger than {limits.max_file_bytes} bytes"])
     try:
@@ -304,6 +312,9 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
         raise TopologyError(c.problems)
     orders = {a.plant.order for a in agents}
     settings = replace(settings, order=max(orders))
+    if settings.execution == "realtime":
+        agents = [replace(a, extra=realtime_series(len(graph.in_neighbours(a.id))))
+                  for a in agents]
     topo = Topology(path, name, settings, tuple(agents), graph, hosts, to_toml(data),
                     deployment, network)
     _check_initial_values(c, topo)

@@ -300,6 +300,9 @@ def _parser() -> argparse.ArgumentParser:
     sp.add_argument("--launch", action="store_true",
                     help="run each point as agent processes (agentd launch), one at a "
                          "time, instead of in-process simulations")
+    sp.add_argument("--dask", metavar="ADDRESS",
+                    help="submit the points to this Dask distributed scheduler "
+                         "(tcp://host:8786; the dask extra; workers need agentd installed)")
     sp.add_argument("--format", choices=["png", "svg", "pdf"], default="png")
     sp.add_argument("--max-steps", type=count, default=None, help=argparse.SUPPRESS)
     sp.add_argument("--max-agents", type=count, default=None, help=argparse.SUPPRESS)
@@ -707,9 +710,12 @@ def cmd_sweep(args: argparse.Namespace) -> int:
             paths.writable_file(out / name, "-o", replace=args.force)
     try:
         swept, rows = sweep.run(args.topology, args.set, str(out), launch=args.launch,
-                                jobs=args.jobs or sweep.default_jobs(), limits=_limits(args))
+                                jobs=args.jobs or sweep.default_jobs(), limits=_limits(args),
+                                dask=args.dask)
     except table.GridError as exc:
         raise InputError(f"{args.topology}: {exc}") from None
+    except sweep.SweepError as exc:
+        raise InputError(str(exc)) from None
     out.mkdir(parents=True, exist_ok=True)
     table.write_csv(out / "sweep.csv", swept, rows)
     table.write_parquet(out / "sweep.parquet", swept, rows)

@@ -124,11 +124,14 @@ class RealtimeDriver:
             late, missed = ticker.wait(node.tick, stopping)
             if self.failure is not None:
                 raise self.failure
+            node.tick_late = late                # recorded with the ticks it spans
             for _ in range(min(missed, node.final_tick - node.tick)):
                 node.step(skip=True)             # held: the plant runs on, u unchanged
                 deadlines.skipped += 1
             if missed:
                 self.publish_batches()
+                late -= missed * self.period
+                node.tick_late = late
             start = clock()
             k, output = node.sample()
             self.put(encode(me, k, 0, *output))
@@ -137,7 +140,7 @@ class RealtimeDriver:
                     self._take(j, sample.payload.to_bytes(), k, size)
             node.step()
             self.publish_batches()
-            deadlines.lateness.append(late - missed * self.period if missed else late)
+            deadlines.lateness.append(late)
             deadlines.compute.append(clock() - start)
 
     def _take(self, sender: str, payload: bytes, k: int, size: int) -> None:

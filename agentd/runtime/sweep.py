@@ -24,6 +24,8 @@ from agentd.formats.sweep import grid
 from agentd.formats.topology import Limits, TopologyError, load
 from agentd.runtime.lifecycle import say
 
+DASK_CONNECT_S = 10.0
+
 
 @dataclass(frozen=True)
 class Point:
@@ -58,14 +60,17 @@ def _values(item: str) -> list[str]:
     return split_values(item.partition("=")[2])
 
 
-def simulate_point(path: str, limits: Limits, point: Point) -> dict:
-    """One point in this process, as `agentd simulate` runs it: its row."""
+def simulate_point(path: str, limits: Limits, point: Point, raw: bytes | None = None) -> dict:
+    """One point in this process, as `agentd simulate` runs it: its row. `raw`: the file's
+    bytes, for a worker on another machine (it needs agentd and the plug-ins, not the file)."""
     from agentd.core.closed_loop import NonFiniteState
     from agentd.core.metrics import trajectory_metrics
     from agentd.core.reference import simulate
     from agentd.core.summary import summarize
     from agentd.core.twin import link_report
-    topo = load(path, limits, point.sets)
+    from agentd.formats.topology import from_bytes
+    topo = load(path, limits, point.sets) if raw is None else from_bytes(raw, path, limits,
+                                                                         point.sets)
     row: dict = {"point": point.index, **point.values}
     try:
         traj = simulate(topo)
@@ -102,17 +107,25 @@ def launch_point(path: str, limits: Limits, point: Point, work: Path) -> dict:
         pairs = recording.agent_columns(a.id)
         samples[a.id] = {k: recording.values(e) for k, e in pairs}
         samples[a.id]["t"] = recording.times[pairs[0][1]]
+    realtime = data.get("realtime") or {"links": {}, "agents": {}}
     row.update(status=data["status"], **trajectory_metrics(topo, samples),
-               lost=0, late=0, skipped=0)
+               lost=sum(r["lost"] for r in realtime["links"].values()),
+               late=sum(r["late"] for r in realtime["links"].values()),
+               skipped=sum(r["skipped"] for r in realtime["agents"].values()))
     return row
 
 
 def run(path: str, sets: Sequence[str], out_dir: str, *, jobs: int, launch: bool,
-        limits: Limits, quiet: bool = False) -> tuple[list[str], list[dict]]:
-    """Every point of the grid; (swept paths, rows in point order)."""
+        limits: Limits, quiet: bool = False, dask: str | None = None
+        ) -> tuple[list[str], list[dict]]:
+    """Every point of the grid; (swept paths, rows in point order). `dask`: the address of
+    a Dask distributed scheduler to submit the points to instead of a local pool."""
     paths, points = plan(path, sets, limits)
     rows: list[dict] = []
+    if dask:
+        return paths, on_dask(dask, path, limits, points, quiet)
     if launch:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)     # validated: now it may exist
         with tempfile.TemporaryDirectory(prefix="agentd-sweep-", dir=out_dir) as work:
             for point in points:
                 rows.append(launch_point(path, limits, point, Path(work)))
@@ -124,6 +137,33 @@ def run(path: str, sets: Sequence[str], out_dir: str, *, jobs: int, launch: bool
             rows.append(future.result())
             _progress(rows, len(points), quiet)
     return paths, rows
+
+
+def on_dask(address: str, path: str, limits: Limits, points: list[Point], quiet: bool
+            ) -> list[dict]:
+    """The points on an existing Dask distributed cluster (the `dask` extra): each worker
+    gets the topology's bytes, and needs agentd and the topology's plug-ins installed."""
+    try:
+        from distributed import Client
+    except ImportError:
+        raise SweepError("--dask: needs the dask extra (pip install -e '.[dask]')") from None
+    raw = Path(path).read_bytes()
+    try:
+        client = Client(address, timeout=DASK_CONNECT_S)
+    except (OSError, TimeoutError) as exc:
+        raise SweepError(f"--dask {address}: no scheduler there ({exc})") from None
+    rows: list[dict] = []
+    with client:
+        futures = client.map(simulate_point, [path] * len(points), [limits] * len(points),
+                             points, [raw] * len(points), pure=False)
+        for future in futures:
+            rows.append(future.result())
+            _progress(rows, len(points), quiet)
+    return rows
+
+
+class SweepError(ValueError):
+    pass
 
 
 def _progress(rows: list[dict], total: int, quiet: bool) -> None:
