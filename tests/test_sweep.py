@@ -54,28 +54,34 @@ def test_a_bad_grid_value_is_refused_before_any_point_runs(tmp_path):
 
 
 def test_a_sweep_of_delay_and_loss_writes_the_table_and_the_plots(tmp_path):
-    """Paper case 1 as sampled agents to t = 20, 2 delays x 2 loss rates in two workers:
-    one row per point with its metrics and losses, the same numbers in the Parquet file,
-    a plot per metric and a heat map per metric."""
+    """Paper case 1 as sampled agents to t = 5, 5 delays x 3 loss rates (the README's
+    grid, shorter) in two workers: one row per point with its metrics and losses, the same
+    numbers in the Parquet file, a plot per metric and a heat map per metric."""
     out = tmp_path / "sweep"
-    done = agentd("sweep", FIRST, "--set", "run.execution=realtime", "--set", "run.t_end=20",
-                  "--set", "network.delay=0.02,0.1", "--set", "network.loss=0,0.2",
-                  "-o", out, "-j", "2", timeout=300)
+    delays, losses = ["0.01", "0.02", "0.05", "0.1", "0.2"], ["0", "0.1", "0.3"]
+    done = agentd("sweep", FIRST, "--set", "run.execution=realtime", "--set", "run.t_end=5",
+                  "--set", f"network.delay={','.join(delays)}",
+                  "--set", f"network.loss={','.join(losses)}", "-o", out, "-j", "2",
+                  timeout=300)
     assert done.returncode == 0, done.stderr
     with open(out / "sweep.csv") as fh:
         rows = list(csv.DictReader(fh))
     assert [(r["network.delay"], r["network.loss"]) for r in rows] == [
-        ("0.02", "0"), ("0.02", "0.2"), ("0.1", "0"), ("0.1", "0.2")]
+        (d, loss) for d in delays for loss in losses]
     assert {r["status"] for r in rows} <= {"reached", "not-reached"}
-    assert [int(r["lost"]) > 0 for r in rows] == [False, True, False, True]
+    assert [int(r["lost"]) > 0 for r in rows] == [loss != "0" for _ in delays
+                                                   for loss in losses]
+    by_loss = {loss: [int(r["lost"]) for r in rows if r["network.loss"] == loss]
+               for loss in losses}
+    assert all(len(set(v)) == 1 for v in by_loss.values())   # the same draws at every delay
     for r in rows:
         assert float(r["final_error"]) >= 0 and float(r["effort"]) > 0
     import pyarrow.parquet as pq
     table = pq.read_table(out / "sweep.parquet").to_pydict()
     assert table["final_error"] == [float(r["final_error"]) for r in rows]
     pictures = {p.name for p in out.glob("*.png")}
-    assert {"final_error.png", "settling_time.png", "effort.png", "max_u.png", "lost.png",
-            "final_error_map.png", "effort_map.png"} <= pictures
+    assert {"final_error.png", "final_spread.png", "settling_time.png", "effort.png",
+            "max_u.png", "lost.png", "final_error_map.png", "effort_map.png"} <= pictures
     again = agentd("sweep", FIRST, "--set", "network.delay=0.02,0.1", "-o", out)
     assert again.returncode == 2 and "exists (use --force" in again.stderr
 
@@ -85,7 +91,8 @@ def test_a_sweep_with_launch_runs_each_point_as_agent_processes(tmp_path):
     their rows count the samples the links lost, as the launches reported them."""
     out = tmp_path / "launched"
     done = agentd("sweep", FIRST, "--set", "run.execution=realtime", "--set", "run.t_end=1",
-                  "--set", "network.loss=0,0.3", "--launch", "-o", out, timeout=300)
+                  "--set", "network.loss=0,0.3", "--launch", "-o", out, "--no-plots",
+                  timeout=300)
     assert done.returncode == 0, done.stderr
     with open(out / "sweep.csv") as fh:
         rows = list(csv.DictReader(fh))
@@ -93,6 +100,7 @@ def test_a_sweep_with_launch_runs_each_point_as_agent_processes(tmp_path):
     assert int(rows[0]["lost"]) == 0 < int(rows[1]["lost"])
     assert all(r["status"] == "not-reached" and float(r["effort"]) > 0 for r in rows)
     assert not list(out.glob("agentd-sweep-*"))              # its work files are gone
+    assert not list(out.glob("*.png"))                        # --no-plots
 
 
 def test_a_sweep_on_a_local_dask_cluster_gives_the_pools_rows(tmp_path, monkeypatch):
@@ -104,10 +112,10 @@ def test_a_sweep_on_a_local_dask_cluster_gives_the_pools_rows(tmp_path, monkeypa
                                   host="127.0.0.1", dashboard_address=None) as cluster:
         on_dask = agentd("sweep", FIRST, *(a for s in grid_sets for a in ("--set", s)),
                          "--dask", cluster.scheduler_address, "-o", tmp_path / "dask",
-                         timeout=300)
+                         "--no-plots", timeout=300)
     assert on_dask.returncode == 0, on_dask.stderr
     local = agentd("sweep", FIRST, *(a for s in grid_sets for a in ("--set", s)),
-                   "-o", tmp_path / "local", timeout=300)
+                   "-o", tmp_path / "local", "--no-plots", timeout=300)
     assert local.returncode == 0, local.stderr
     assert (tmp_path / "dask" / "sweep.csv").read_text() == \
         (tmp_path / "local" / "sweep.csv").read_text()

@@ -304,6 +304,7 @@ def _parser() -> argparse.ArgumentParser:
                     help="submit the points to this Dask distributed scheduler "
                          "(tcp://host:8786; the dask extra; workers need agentd installed)")
     sp.add_argument("--format", choices=["png", "svg", "pdf"], default="png")
+    sp.add_argument("--no-plots", action="store_true", help="write the tables only")
     sp.add_argument("--max-steps", type=count, default=None, help=argparse.SUPPRESS)
     sp.add_argument("--max-agents", type=count, default=None, help=argparse.SUPPRESS)
     force(sp)
@@ -721,7 +722,7 @@ def cmd_sweep(args: argparse.Namespace) -> int:
     table.write_parquet(out / "sweep.parquet", swept, rows)
     print(out / "sweep.csv")
     print(out / "sweep.parquet")
-    if swept:
+    if swept and not args.no_plots:
         try:
             for path in table.plot(out, swept, rows, args.format):
                 print(path)
