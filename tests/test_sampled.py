@@ -178,3 +178,12 @@ def test_the_readmes_network_table_is_valid_and_means_what_it_says():
     assert topo.network.default.loss == 0.1
     assert topo.network.link("4", "1").delay == 0.2 and topo.network.link("4", "1").loss == 0.1
     assert topo.network.link("2", "1").delay == 0.05
+
+
+def test_check_says_how_a_realtime_run_samples_and_what_its_links_do():
+    done = in_process("check", LINEAR, "--execution", "realtime", "--set", "run.period=0.02",
+                      "--set", "network.delay=0.04", "--set", "network.loss=0.1",
+                      "--set", 'network.links=[{from = "4", to = "1", delay = 0.2}]')
+    assert done.returncode == 0, done.stderr
+    assert ("realtime: period 0.02 s; links: delay 0.04 s, jitter 0 s (uniform), loss 0.1 "
+            "(bernoulli), seed 0; 1 link(s) of their own") in done.stdout

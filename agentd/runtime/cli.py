@@ -601,6 +601,13 @@ def cmd_check(args: argparse.Namespace) -> int:
     from agentd.core.summary import predicted_formula
     laws = sorted({f"{a.law_name.name} on {a.plant_name.name}" for a in topo.agents})
     print(f"laws: {', '.join(laws)}; outputs ({', '.join(topo.outputs)})")
+    if topo.network is not None:
+        link = topo.network.default
+        print(f"realtime: period {topo.settings.period:g} s; links: delay {link.delay:g} s, "
+              f"jitter {link.jitter:g} s ({link.jitter_kind}), loss {link.loss:g} "
+              f"({link.loss_model}), seed {topo.network.seed}"
+              + (f"; {len(topo.network.edges)} link(s) of their own" if topo.network.edges
+                 else ""))
     point = topo.predicted_outputs()
     if point is None:
         print("predicted consensus point: none (the law gives none; reached = agreement)")
