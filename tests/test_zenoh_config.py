@@ -36,7 +36,3 @@ def test_multicast_only_when_asked_for():
     assert get(lan, "scouting/multicast/enabled") is True
     assert NetworkOptions(multicast=True).is_lan
 
-
-def test_child_flags_round_trip():
-    opts = NetworkOptions(connect=("tcp/127.0.0.1:7447",), mode="client")
-    assert opts.to_args() == ["--connect", "tcp/127.0.0.1:7447", "--zenoh-mode", "client"]

@@ -149,9 +149,11 @@ class LockstepDriver:
                                 raise ConflictingValues(conflict_text(self.node))
                             if nudge_fetched and reason == "stale tag":
                                 self._note_twin(j, tag_of(value[0], value[1]))
-                        request = recovery_after(j, tag_of(value[0], value[1]))
-                        if request is not None:             # a gap: the awaited one was lost
-                            self._fetch(request)
+                        tag = tag_of(value[0], value[1])
+                        if tag > node.tag:          # ahead of the point: maybe a gap
+                            request = recovery_after(j, tag)
+                            if request is not None:         # the awaited one was lost
+                                self._fetch(request)
                 j = missing()
             if advance():
                 self.publish_batches()

@@ -43,23 +43,6 @@ class NetworkOptions:
         """Anything beyond the loopback default was asked for."""
         return bool(self.connect or self.listen or self.config_file or self.multicast)
 
-    def to_args(self) -> list[str]:
-        """The same options as command-line flags, for child processes."""
-        args: list[str] = []
-        for endpoint in self.connect:
-            args += ["--connect", endpoint]
-        for endpoint in self.listen:
-            args += ["--listen", endpoint]
-        if self.config_file:
-            args += ["--zenoh-config", self.config_file]
-        if self.multicast:
-            args += ["--multicast"]
-        if self.mode != "peer":
-            args += ["--zenoh-mode", self.mode]
-        if not self.gossip:
-            args += ["--zenoh-gossip", "off"]
-        return args
-
 
 def with_lease(options: NetworkOptions, lease_s: float) -> NetworkOptions:
     """The same options with a Zenoh link lease of `lease_s` (Zenoh's default is 10 s, with
