@@ -1,11 +1,14 @@
 """Realtime agent processes (execution = "realtime"): each agent on its own clock, sampling
-every period, never waiting; against its simulated twin, and when an agent is paused."""
+every period, never waiting; against its simulated twin, when an agent is paused, and under
+a flood."""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -115,3 +118,46 @@ def test_a_ticker_waits_for_each_tick_and_says_how_many_it_missed():
     report = d.report(0.01)
     assert report["lateness_p50_s"] == 0.001 and report["lateness_max_s"] == 0.5
     assert report["lateness_p99_s"] == 0.001 and report["ticks"] == 100
+
+
+def test_a_flood_on_an_agents_key_neither_wedges_nor_stops_the_clock(tmp_path):
+    """Tens of thousands of messages on agent 1's stage key (garbage, and well-formed
+    samples stamped far ahead), from a separate session, while a realtime run goes on:
+    every agent keeps its clock (each tick taken at most a ring's worth of messages per
+    in-neighbour), the garbage is counted, and the run completes."""
+    import threading
+
+    import msgpack
+
+    from agentd.formats import wire
+    from agentd.runtime.launcher import free_loopback_endpoint
+    from agentd.runtime.zenoh_config import NetworkOptions, open_session
+
+    from conftest import launch_alongside, wait_until_alive
+    run_id, endpoint, stop = f"rt-flood-{os.getpid()}", free_loopback_endpoint(), \
+        threading.Event()
+    sent = {"n": 0}
+
+    def flood() -> None:
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        pub = session.declare_publisher(wire.stage_key(run_id, "1"))
+        garbage = msgpack.packb({"ver": 7, "id": "1"})
+        try:
+            wait_until_alive(session, wire.alive_key(run_id, "4"), stop)
+            deadline = time.monotonic() + 60
+            while not stop.is_set() and sent["n"] < 60_000 and time.monotonic() < deadline:
+                k = sent["n"]
+                pub.put(wire.encode_stage("1", 10**6 + k, 0, 9.0) if k % 2 else garbage)
+                sent["n"] += 1
+        finally:
+            pub.undeclare()
+            session.close()
+
+    result, data = launch_alongside(flood, stop, tmp_path, "2", run_id, endpoint,
+                                    *sets("run.execution=realtime", "network.delay=0.05"))
+    assert sent["n"] >= 5_000, sent
+    assert result.returncode == ExitCode.NOT_REACHED, result.stderr
+    assert "Traceback" not in result.stderr
+    for a in data["agents"].values():
+        assert a["realtime"]["ticks"] + a["realtime"]["skipped"] == 201
+    assert data["agents"]["4"]["dropped"] > 0

@@ -31,6 +31,7 @@ from agentd.runtime.placement import pin_lockstep_thread
 
 SLICE_S = 0.05                 # the longest sleep between two looks at the stop flag
 RT_PRIORITY = 10               # SCHED_FIFO priority of the driver thread, where allowed
+DRAIN_MAX = 1024               # messages taken per in-neighbour per tick (its ring's size)
 
 
 @dataclass
@@ -136,7 +137,10 @@ class RealtimeDriver:
             k, output = node.sample()
             self.put(encode(me, k, 0, *output))
             for j, ring in self.rings.items():
-                while (sample := ring.try_recv()) is not None:
+                for _ in range(DRAIN_MAX):      # bounded: a flood cannot hold the tick
+                    sample = ring.try_recv()
+                    if sample is None:
+                        break
                     self._take(j, sample.payload.to_bytes(), k, size)
             node.step()
             self.publish_batches()
