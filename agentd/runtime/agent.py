@@ -106,7 +106,6 @@ class Agent:
             self.driver: LockstepDriver | RealtimeDriver = RealtimeDriver(
                 self.node, put=lambda payload: None, rings={},
                 publish_batches=self._publish_batches, period=topo.settings.period)
-            self.discarded = 0
         else:
             self.driver = LockstepDriver(
                 self.node, opts.run_id,
