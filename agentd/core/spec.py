@@ -13,6 +13,7 @@ from agentd.core.model import Law, Plant, Series, series_of
 
 COUPLINGS = ("exact", "hold")
 EXECUTIONS = ("lockstep", "realtime")
+EXCHANGE_MODES = ("lockstep", "window")   # how an exact run exchanges stage values
 RESTART_POLICIES = ("never", "on-failure")
 
 
@@ -81,6 +82,9 @@ class Deployment:
     checkpoint_every: int = 500     # steps between an agent's checkpoints (restart, resume)
     restart: str = "never"          # what the launcher does when a process fails
     max_restarts: int = 3           # per process, with restart = "on-failure"
+    exchange: str = "lockstep"      # exact runs: "lockstep" (a message per stage) or
+                                    # "window" (agentd.core.window: one per iteration)
+    window: int = 50                # exchange = "window": steps per window
 
 
 @dataclass(frozen=True)

@@ -26,6 +26,7 @@ from agentd.core.model import MATH, validate
 from agentd.core.sampled import realtime_series
 from agentd.core.spec import (
     COUPLINGS,
+    EXCHANGE_MODES,
     EXECUTIONS,
     RESTART_POLICIES,
     AgentSpec,
@@ -256,7 +257,8 @@ def parse(data: dict, path: str = "<topology>", limits: Limits = DEFAULT_LIMITS)
                      "network"}, "file")
     run = c.table(data, "run", "file")
     c.unknown(run, {"order", "dt", "t_end", "tolerance", "coupling", "telemetry_batch",
-                    "checkpoint_every", "restart", "max_restarts", "execution", "period"},
+                    "checkpoint_every", "restart", "max_restarts", "execution", "period",
+                    "exchange", "window"},
               "[run]", "run.")
     settings, deployment = _settings(c, run)
     if "network" in data and settings is not None and settings.execution != "realtime":
@@ -509,6 +511,17 @@ def _settings(c: _Checker, run: dict) -> tuple[RunSettings | None, Deployment]:
     if execution not in EXECUTIONS:
         c.fail("[run]", "run.execution", f"must be one of {EXECUTIONS}, got {execution!r}")
     period = c.number(run, "period", "[run]", positive=True, prefix="run.", default=dt or 1.0)
+    exchange = run.get("exchange", "lockstep")
+    if exchange not in EXCHANGE_MODES:
+        c.fail("[run]", "run.exchange", f"must be one of {EXCHANGE_MODES}, got {exchange!r}")
+    window = run.get("window", Deployment.window)
+    if isinstance(window, bool) or not isinstance(window, int) or not 1 <= window <= 10_000:
+        c.fail("[run]", "run.window", f"must be an integer in 1..10000 (steps), got {window!r}")
+    if "window" in run and exchange != "window":
+        c.fail("[run]", "run.window", 'only with exchange = "window"')
+    if exchange == "window" and execution == "realtime":
+        c.fail("[run]", "run.exchange", 'exchange = "window" is an exact run\'s (a realtime '
+                                        "run exchanges samples on its clock)")
     if len(c.problems) > before:
         return None, Deployment()
     if execution != "realtime" and "period" in run:       # said, and the rest checked too
@@ -524,7 +537,7 @@ def _settings(c: _Checker, run: dict) -> tuple[RunSettings | None, Deployment]:
                                        "keeps no checkpoints)")
         return None, Deployment()
     settings = RunSettings(order or 1, dt, t_end, tol, coupling, execution, period_steps)
-    deployment = Deployment(batch, every, restart, most)
+    deployment = Deployment(batch, every, restart, most, exchange, window)
     settings = _check_grid(c, settings, deployment, "[run]")
     if settings is not None and execution == "realtime" and settings.n_steps % period_steps:
         c.fail("[run]", "run.t_end", f"must be a whole number of periods ({period!r} s), got "
@@ -663,6 +676,11 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
         c.fail("command line", "--coupling", f"must be one of {COUPLINGS}")
     if "restart" in changes and changes["restart"] not in RESTART_POLICIES:
         c.fail("command line", "--restart", f"must be one of {RESTART_POLICIES}")
+    if "exchange" in changes and changes["exchange"] not in EXCHANGE_MODES:
+        c.fail("command line", "--exchange", f"must be one of {EXCHANGE_MODES}")
+    if "window" in changes and not (isinstance(changes["window"], int)
+                                    and 1 <= changes["window"] <= 10_000):
+        c.fail("command line", "--window", "must be an integer in 1..10000 (as in [run])")
     for key, most in (("checkpoint_every", 100_000), ("max_restarts", 1000)):
         if key in changes and not (isinstance(changes[key], int)
                                    and 0 <= changes[key] <= most):
@@ -686,7 +704,8 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
     return replace(topo, settings=settings, deployment=deployment, effective=to_toml(data))
 
 
-DEPLOYMENT_FIELDS = ("telemetry_batch", "checkpoint_every", "restart", "max_restarts")
+DEPLOYMENT_FIELDS = ("telemetry_batch", "checkpoint_every", "restart", "max_restarts",
+                     "exchange", "window")
 
 
 def _agent(c: _Checker, raw: Any, k: int, order: int | None, defaults: dict, seen: set[str],
