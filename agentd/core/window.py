@@ -22,8 +22,9 @@ lockstep's in every float (its samples and end state too, not only its outputs).
 message carries, for every agent, the latest streak [first, last] of consecutive unchanged
 iterations its sender knows of (reports are facts and merge by their latest `last`); a node
 that knows a common iteration m in every agent's streak (max first <= min last) knows the
-window is final, and its own iterations >= m are the lockstep's. It starts the next window at once; its first message
-there carries m, so a neighbour learns the window is final one hop later.
+window is final, and its own iterations >= m are the lockstep's. It starts the next window
+at once; its first message there carries m, so a neighbour learns the window is final one
+hop later.
 
 A restarted node resumes at a window boundary (its checkpoint) and replays: a neighbour
 serves its iteration messages of its current and previous window and the final values of
@@ -134,6 +135,7 @@ class WindowNode:
         self.iterations: list[int] = []      # per final window: iterations this node ran
         self.fixed_points: list[int] = []    # per final window: its fixed-point iteration m
         self.sent = 0                        # messages handed out
+        self.superseded = 0                  # ... received for the window just finished
         self.computed_steps = 0              # RK4 steps integrated, over all iterations
         self._finals: dict[int, WindowMessage] = {}
         self._served_before: dict[int, WindowMessage] = {}   # the previous window's
@@ -179,6 +181,11 @@ class WindowNode:
         return self.step * STAGES
 
     @property
+    def progress(self) -> tuple[int, int]:
+        """(window, iteration): changes whenever the node gets on."""
+        return self.window.index, self.n
+
+    @property
     def state(self) -> list[float]:
         return list(self.integrator.y)
 
@@ -197,6 +204,9 @@ class WindowNode:
             return self._drop("bad window message")
         w = self.window.index
         if msg.window < w or self.finished:
+            if msg.window == w - 1 or self.finished:
+                self.superseded += 1      # a neighbour still iterating on a window this
+                return "superseded"       # node already found final: expected, no drop
             return self._drop("stale window")
         if msg.window > w + 1:
             return self._drop("window too far ahead")
@@ -612,10 +622,12 @@ def _first_change(old: list, new: list, value_bytes: int) -> int | None:
     return first
 
 
-def build_window_node(topo: Topology, agent_id: str, traced: bool = True) -> WindowNode:
-    """The window node of one agent of a topology, as every runner builds it."""
+def build_window_node(topo: Topology, agent_id: str, *, checkpoints: bool = True,
+                      traced: bool = True) -> WindowNode:
+    """The window node of one agent of a topology, as every runner builds it
+    (`checkpoints` False: no snapshots, for a run without a run directory)."""
     d = topo.deployment
     return WindowNode(topo.agent(agent_id), topo.graph.in_neighbours(agent_id), topo.settings,
                       [a.id for a in topo.agents], window=d.window,
-                      telemetry_batch=d.telemetry_batch, checkpoint_every=d.checkpoint_every,
-                      traced=traced)
+                      telemetry_batch=d.telemetry_batch,
+                      checkpoint_every=d.checkpoint_every if checkpoints else 0, traced=traced)

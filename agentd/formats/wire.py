@@ -18,6 +18,7 @@ import msgpack
 from agentd.core.node import StageValue
 from agentd.core.rk4 import STAGES
 from agentd.core.samples import TelemetryBatch
+from agentd.core.window import WindowMessage
 
 VERSION = 3
 MAX_COLUMNS = 1024            # columns of one telemetry batch (a sample's scalars)
@@ -80,6 +81,18 @@ def window_key(run: str, agent: str) -> str:
 
 # --- query parameters (bounded: a query never asks for more than MAX_PER_QUERY items) -------
 MAX_PER_QUERY = 64
+
+
+def iteration_parameters(window: int, iteration: int) -> str:
+    """A window-exchange recovery query: the sender's message of (window, iteration)."""
+    return f"window={window};iteration={iteration}"
+
+
+def iteration_request(parameters: object) -> tuple[int, int] | None:
+    window, iteration = _int(parameters.get("window")), _int(parameters.get("iteration"))
+    if window is None or iteration is None:
+        return None
+    return window, iteration
 
 
 def window_parameters(first: int, count: int) -> str:
@@ -246,6 +259,58 @@ def _checked_stage(payload: bytes, expected_sender: str, size: int) -> StageValu
     if any(c - c != 0.0 for c in output):
         raise WireError("non-finite value")
     return StageValue(step, stage, *output)
+
+
+# --- window messages (exchange = "window", agentd.core.window) ----------------------------
+# marker u8 (VERSION | 0x80: never a stage record's), 0 u8, agents u16, window i64,
+# iteration i64, fixed i64, value bytes u32; then the streaks' firsts and lasts (i64 per
+# agent each), the values (f64, little-endian), then the sender's id in UTF-8.
+_WINDOW_HEAD = struct.Struct("<BBHqqqI")
+WINDOW_MARK = VERSION | 0x80
+
+
+def encode_window(agent: str, msg: WindowMessage) -> bytes:
+    n, values = len(msg.firsts), msg.values
+    if sys.byteorder != "little":            # the node's values are native f64
+        floats = array("d")
+        floats.frombytes(values)
+        floats.byteswap()
+        values = floats.tobytes()
+    return b"".join((_WINDOW_HEAD.pack(WINDOW_MARK, 0, n, msg.window, msg.iteration, msg.fixed,
+                                       len(values)),
+                     struct.pack(f"<{2 * n}q", *msg.firsts, *msg.lasts), values,
+                     agent.encode()))
+
+
+def decode_window(payload: bytes, expected_sender: str, agents: int, size: int,
+                  most_values: int) -> WindowMessage:
+    """The window message of `expected_sender` in a run of `agents` agents whose outputs
+    have `size` components, at most `most_values` of them; WireError if it is not one."""
+    head = _WINDOW_HEAD.size
+    if len(payload) < head:
+        raise WireError("bad length")
+    mark, _, n, window, iteration, fixed, count = _WINDOW_HEAD.unpack_from(payload)
+    if mark != WINDOW_MARK:
+        raise WireError("bad version")
+    if n != agents or count % (8 * size) or count > 8 * size * most_values:
+        raise WireError("bad field", "agents or values")
+    body = head + 16 * n + count
+    if len(payload) <= body:
+        raise WireError("bad length")
+    if payload[body:] != expected_sender.encode():
+        raise WireError("wrong sender")
+    streaks = struct.unpack_from(f"<{2 * n}q", payload, head)
+    if window < 0 or iteration < 0 or fixed < 0 or min(streaks, default=0) < 0:
+        raise WireError("bad tag")
+    values = payload[head + 16 * n:body]
+    floats = array("d")
+    floats.frombytes(values)
+    if sys.byteorder != "little":
+        floats.byteswap()
+        values = floats.tobytes()
+    if sum(c - c for c in floats) != 0.0:      # an inf or nan among them
+        raise WireError("non-finite value")
+    return WindowMessage(window, iteration, fixed, values, streaks[:n], streaks[n:])
 
 
 # --- telemetry batches ------------------------------------------------------------------

@@ -36,6 +36,7 @@ from agentd.core.sampled import SampledNode, build_sampled_node
 from agentd.core.schedule import STAGES
 from agentd.core.spec import Topology
 from agentd.core.twin import link_report
+from agentd.core.window import WindowNode, build_window_node
 from agentd.formats import checkpoint, wire
 from agentd.runtime import faults
 from agentd.runtime.exit_codes import ExitCode
@@ -47,6 +48,7 @@ from agentd.runtime.placement import express_stages
 from agentd.runtime.presence import Presence
 from agentd.runtime.realtime import RealtimeDriver
 from agentd.runtime.served import BatchHistory, serve_queries
+from agentd.runtime.window_driver import WindowDriver
 from agentd.runtime.zenoh_config import NetworkOptions, open_session
 
 EXIT_OK, EXIT_START_TIMEOUT, EXIT_RUN_FAILED, EXIT_END_TIMEOUT, EXIT_DISK = (
@@ -93,8 +95,14 @@ class Agent:
                  net: NetworkOptions) -> None:
         self.topo, self.id, self.opts, self.net = topo, agent_id, opts, net
         self.realtime = topo.settings.execution == "realtime"
-        self.node: AgentNode | SampledNode = (build_sampled_node(topo, agent_id)
-                                              if self.realtime else build_node(topo, agent_id))
+        self.windowed = not self.realtime and topo.deployment.exchange == "window"
+        self.node: AgentNode | SampledNode | WindowNode
+        if self.realtime:
+            self.node = build_sampled_node(topo, agent_id)
+        elif self.windowed:
+            self.node = build_window_node(topo, agent_id, checkpoints=bool(opts.run_dir))
+        else:
+            self.node = build_node(topo, agent_id)
         self.in_nbrs = self.node.neighbours
         self.out_nbrs = topo.graph.out_neighbours(agent_id)
         spill = (checkpoint.agent_dir(opts.run_dir, agent_id) / "telemetry.spill"
@@ -103,9 +111,13 @@ class Agent:
                                     spill=spill, on_spill_error=self._spill_failed)
         self._checkpoints: queue.SimpleQueue = queue.SimpleQueue()
         if self.realtime:
-            self.driver: LockstepDriver | RealtimeDriver = RealtimeDriver(
+            self.driver: LockstepDriver | RealtimeDriver | WindowDriver = RealtimeDriver(
                 self.node, put=lambda payload: None, rings={},
                 publish_batches=self._publish_batches, period=topo.settings.period)
+        elif self.windowed:
+            self.driver = WindowDriver(self.node, opts.run_id, checkpoint=self._checkpoints.put,
+                                       publish_batches=self._publish_batches,
+                                       discarder=faults.Discarder(opts.drop_fraction, agent_id))
         else:
             self.driver = LockstepDriver(
                 self.node, opts.run_id,
@@ -198,8 +210,13 @@ class Agent:
         return self.node.steps if self.realtime else self.node.step
 
     def _window_replies(self, query: zenoh.Query) -> list[tuple[str, bytes]]:
-        first, count = wire.window_request(query.parameters)
         base = wire.window_key(self.opts.run_id, self.id)
+        if self.windowed:           # one message: (window, iteration) or the final values
+            asked = wire.iteration_request(query.parameters)
+            msg = self.node.served(*asked) if asked is not None else None
+            return [] if msg is None else [(f"{base}/{asked[0]}/{asked[1]}",
+                                            wire.encode_window(self.id, msg))]
+        first, count = wire.window_request(query.parameters)
         out = []
         for tag in range(first, first + count):
             value = self.node.served(tag)
@@ -297,11 +314,16 @@ class Agent:
                  f"(every one of {len(refused)} is corrupt)", fatal=True,
                  then="the agent cannot resume; start the run again")
             raise DiskFailure(f"every checkpoint in {directory} is corrupt")
+        if snapshot is not None:
+            try:
+                self.node.restore(snapshot)
+            except (ValueError, KeyError, TypeError) as exc:   # another exchange's, say
+                say(f"agent {self.id}: checkpoint refused: {exc}")
+                snapshot = None
+            else:
+                self.resumed_from = self.node.step
         if snapshot is None:
             say(f"agent {self.id}: no usable checkpoint in {directory}; starting from t = 0")
-        else:
-            self.node.restore(snapshot)
-            self.resumed_from = self.node.step
         self.driver.catching_up = set(self.in_nbrs)
         emit("resumed", id=self.id, step=self.resumed_from or 0)
 
@@ -317,18 +339,15 @@ class Agent:
             answered = self._serve()
             self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
-            wait_s = patience.update(self.driver.recovered_needlessly, now)
-            tag = node.tag
+            wait_s = patience.update(getattr(self.driver, "recovered_needlessly", 0), now)
+            tag = node.progress if self.windowed else node.tag
             waiting = tag == last_tag
             if not waiting:
                 last_tag, since, nudged = tag, now, now
             elif now - since > opts.stall_timeout:
-                step, stage = divmod(tag, STAGES)
-                self._abort(NeighbourLost(
-                    f"no stage value from {node.missing()!r} for step {step} stage "
-                    f"{stage} within {opts.stall_timeout:g} s"))
+                self._abort(NeighbourLost(self._stall_text()))
                 return
-            elif now - nudged > wait_s and (j := node.missing()) is not None:
+            elif now - nudged > wait_s and (j := self._awaited()) is not None:
                 nudged = now
                 self.driver.recover_due = True
                 self._wake(j)
@@ -341,6 +360,22 @@ class Agent:
                 delay = min(IDLE_TICK_S, max(WATCH_TICK_S, nudged + wait_s - now))
             else:
                 delay = IDLE_TICK_S
+
+    def _awaited(self) -> str | None:
+        """The in-neighbour the driver waits for, if any."""
+        want = self.node.missing()
+        return want[0] if self.windowed and want is not None else want
+
+    def _stall_text(self) -> str:
+        node, within = self.node, f"within {self.opts.stall_timeout:g} s"
+        if self.windowed:
+            want = node.missing()
+            if want is None:
+                return f"no progress in window {node.window.index} {within}"
+            return (f"no window message from {want[0]!r} for window {want[1]} iteration "
+                    f"{want[2]} {within}")
+        step, stage = divmod(node.tag, STAGES)
+        return f"no stage value from {node.missing()!r} for step {step} stage {stage} {within}"
 
     async def _watch_realtime(self) -> None:
         """Progress, departures and missed deadlines, said on stderr while it runs."""
@@ -455,6 +490,15 @@ class Agent:
                    "realtime": {**driver.deadlines.report(self.topo.settings.period),
                                 "fifo_priority": driver.priority, "driver_cpu_s": driver.cpu,
                                 "links": link_report({self.id: node.stats})}}
+        elif self.windowed:
+            iterations = node.iterations or [0]
+            own = {"steps": node.integrator.step, "recovered": driver.recovered,
+                   "discarded": driver.discarder.count, "caught_up_wall": None,
+                   "lockstep_cpu_s": driver.cpu,
+                   "window": {"size": node.size, "windows": len(node.iterations),
+                              "iterations_mean": sum(iterations) / len(iterations),
+                              "iterations_max": max(iterations), "messages": node.sent,
+                              "computed_steps": node.computed_steps}}
         else:
             own = {"steps": node.integrator.step, "recovered": driver.recovery.recovered,
                    "recovered_by_nudge": driver.recovered_by_nudge,

@@ -39,9 +39,9 @@ from agentd.runtime.zenoh_config import ZenohConfigError
 EXIT_BAD_INPUT = ExitCode.BAD_INPUT
 EXIT_RUN_FAILED = ExitCode.RUN_FAILED
 OVERRIDES = ("dt", "t_end", "tolerance", "coupling", "restart", "max_restarts",
-             "checkpoint_every")
-TEXT_OVERRIDES = ("coupling", "restart")
-INT_OVERRIDES = ("max_restarts", "checkpoint_every")
+             "checkpoint_every", "exchange", "window")
+TEXT_OVERRIDES = ("coupling", "restart", "exchange")
+INT_OVERRIDES = ("max_restarts", "checkpoint_every", "window")
 MAX_TIMEOUT_S = 86400.0
 SMALL_GRAPH = 12              # `check` prints L itself up to this many agents
 
@@ -108,6 +108,12 @@ def _parser() -> argparse.ArgumentParser:
         g.add_argument("--tolerance", help="consensus tolerance on max|x_i - omega^T xbar|")
         g.add_argument("--coupling", help="exact (default: exchange at every RK4 stage) or hold "
                        "(exchange once per step, zero-order hold)")
+        g.add_argument("--exchange", help="how an exact run exchanges: lockstep (default: one "
+                       "message per RK4 stage) or window (windowed waveform relaxation: one "
+                       "message per iteration over a window of steps; the same floats, far "
+                       "fewer round trips across a LAN)")
+        g.add_argument("--window", help="steps per window with --exchange window (default "
+                       f"{Deployment.window})")
         g.add_argument("--restart", help="never (default) or on-failure: the launcher starts "
                        "a failed or hung process again, which resumes from its checkpoint")
         g.add_argument("--max-restarts", help="restarts per process before the run fails "
@@ -470,6 +476,9 @@ def cmd_launch(args: argparse.Namespace) -> int:
     topo = _topology(args)
     if topo.settings.execution == "realtime":
         _realtime_launch(args)
+    if topo.deployment.exchange == "window" and args.pace is not None:
+        raise InputError(f"{args.topology}: --pace: not with exchange = \"window\" (a window "
+                         "is integrated ahead of its neighbours' final values)")
     _outputs(args, **{"--record": args.record, "--json": args.json})
     _check_pace(args, topo)
     args = host_part(args, topo)
