@@ -41,10 +41,13 @@ from typing import NamedTuple
 
 from agentd.core.closed_loop import NonFiniteState, build_integrator
 from agentd.core.node import Conflict, StageValue
-from agentd.core.rk4 import STAGES
+from agentd.core.rk4 import STAGE_OFFSETS, STAGES
 from agentd.core.samples import SampleLog, TelemetryBatch
 from agentd.core.schedule import EXCHANGES, final_tag
 from agentd.core.spec import AgentSpec, RunSettings, Topology
+
+_new_tuple = tuple.__new__      # tuple.__new__(StageValue, (...)): StageValue(...) without
+                                # its Python-level __new__ (agentd.core.node)
 
 FINAL = 0                  # the iteration number of a message holding a window's final values
 DEFAULT_WINDOW = 50        # steps per window (BENCHMARKS.md, "Exact runs across a LAN")
@@ -146,15 +149,19 @@ class WindowNode:
 
     # -- a window's state ------------------------------------------------------------------
     def _begin(self, index: int, previous_fixed: int,
-               held: dict[str, tuple[float, ...] | None]) -> None:
-        """Start window `index` from the integrator's current state (its first step)."""
+               held: dict[str, tuple[float, ...] | None],
+               before: dict[str, tuple[float, ...]] | None = None) -> None:
+        """Start window `index` from the integrator's current state (its first step).
+        `held`: the neighbours' values at its first point; `before`: theirs at the previous
+        window's first point (window 2 on), for the first iteration's guess."""
         self.window = window_at(index, self.size, self.n_steps)
         a, b = self.window.first_step, self.window.last_step
         self._tags = [t for t in range(a * STAGES, b * STAGES + 1)
                       if t == b * STAGES or self._mask[t % STAGES]]
-        self._index_of = {t: e for e, t in enumerate(self._tags)}
+        self._heads = [(t // STAGES, t % STAGES) for t in self._tags]
         self._start = self.integrator.snapshot()
         self._held = held
+        self._before = before or {}
         self.n = 0                           # the last iteration this node computed
         self._previous_fixed = previous_fixed
         self.fixed_at: int | None = None     # m, once the window is known final
@@ -392,7 +399,7 @@ class WindowNode:
         """The window integrated with the neighbours' values `inputs`. The points before
         the first one whose inputs changed since the last iteration compute the same
         floats: the computation resumes from the start of that point's step."""
-        m, vb, tags, index_of = self._m, self._value_bytes, self._tags, self._index_of
+        vb, tags = self._value_bytes, self._tags
         a, b = self.window.first_step, self.window.last_step
         integ, previous = self.integrator, self._computed
         resume = 0                                       # window-relative step
@@ -403,66 +410,95 @@ class WindowNode:
             resume = min(tags[min(change, len(tags) - 1)] // STAGES - a,
                          len(previous.steps) - 1)
         if resume > 0:
-            snap, kept_values, kept_samples = previous.steps[resume]
+            snap, first_e, kept_samples = previous.steps[resume]
             integ.restore(snap)
             values = array("d")
-            values.frombytes(previous.values[:kept_values * vb])
+            values.frombytes(previous.values[:first_e * vb])
             samples, steps = previous.samples[:kept_samples], previous.steps[:resume]
         else:
             integ.restore(self._start)
             values, samples, steps = array("d"), [], []
-        decoders = [self._decoder(j, x) for j, x in zip(self.neighbours, inputs, strict=True)]
+            first_e = 0
+        # The neighbours' stage values at every exchange point from first_e on, as the
+        # lists advance() takes (one StageValue per neighbour, in neighbour order).
+        columns, guessed = [], None
+        for j, x in zip(self.neighbours, inputs, strict=True):
+            column, short = self._stage_values(j, x, first_e)
+            columns.append(column)
+            if short is not None and (guessed is None or short < guessed):
+                guessed = short
+        at = list(zip(*columns, strict=True)) if columns else [()] * (len(tags) - first_e)
         end_tag, last_window = b * STAGES, b == self.n_steps
-        failure, guessed, held = None, None, []
-        mask, final_tag_ = self._mask, self._final_tag
+        failure, held = None, ()
+        mask, final_tag_, m = self._mask, self._final_tag, self._m
+        e = 0
+        extend, output, advance, snapshot = (values.extend, integ.stage_output, integ.advance,
+                                             integ.snapshot)
         for tag in range((a + resume) * STAGES, end_tag + 1):
             stage = tag % STAGES
             if stage == 0 and tag < end_tag:
-                steps.append((integ.snapshot(), len(values) // m, len(samples)))
-                self.computed_steps += 1
+                steps.append((snapshot(), len(values) // m, len(samples)))
             if tag == end_tag or mask[stage]:
                 try:
-                    values.extend(integ.stage_output())
+                    extend(output())
                 except NonFiniteState as exc:
                     exc.agent, failure = self.id, exc
                     break
                 if tag == end_tag and not last_window:
                     break                           # the next window's first point
-                e = index_of[tag]
-                held = []
-                for d in decoders:
-                    v, short = d(e, tag)
-                    if short and guessed is None:
-                        guessed = e
-                    held.append(v)
+                held = at[e]
+                e += 1
             try:
                 if stage:
-                    integ.advance(held)
+                    advance(held)
                 else:
                     y_n = integ.y
-                    signals = integ.advance(held, tag != final_tag_)
-                    samples.append((tag // STAGES, y_n, signals))
+                    samples.append((tag // STAGES, y_n, advance(held, tag != final_tag_)))
             except NonFiniteState as exc:
                 exc.agent, failure = self.id, exc
                 break
+        self.computed_steps += len(steps) - resume
         return Computed(inputs, values.tobytes(), steps, samples, failure, guessed)
 
-    def _decoder(self, j: str, x: bytes | tuple):
-        """(exchange index, tag) -> (j's StageValue, whether it ran short and was held)."""
-        m = self._m
-        if isinstance(x, tuple):                          # the held first-point value
-            return lambda e, tag: (StageValue(tag // STAGES, tag % STAGES, *x), False)
+    def _stage_values(self, j: str, x: bytes | tuple, first: int
+                      ) -> tuple[list[StageValue], int | None]:
+        """Neighbour j's stage values at the exchange points from `first` on, and the first
+        exchange index where its values ran short (its last one is held from there), if
+        they did. `x`: its values (bytes of a message) or the first iteration's guess."""
+        m, heads = self._m, self._heads[first:]
+        if isinstance(x, tuple):
+            before = self._before.get(j)
+            if before is None:                            # the first-point value held
+                return [StageValue(step, stage, *x) for step, stage in heads], None
+            # The secant through the neighbour's values at this window's and the previous
+            # window's first points, extrapolated over the window (the same floats on
+            # every node, a restarted one's too: both points are exact values).
+            slope = [(c - p) / self.size for c, p in zip(x, before, strict=True)]
+            a = self.window.first_step
+            return [StageValue(step, stage, *(c + k * ((step - a) + STAGE_OFFSETS[stage])
+                                              for c, k in zip(x, slope, strict=True)))
+                    for step, stage in heads], None
         floats = array("d")
         floats.frombytes(x)
         count = len(floats) // m
-        fallback = self._held.get(j) or tuple(floats[-m:])
-
-        def get(e: int, tag: int) -> tuple[StageValue, bool]:
-            if e < count:
-                return StageValue(tag // STAGES, tag % STAGES, *floats[e * m:e * m + m]), False
-            last = tuple(floats[(count - 1) * m:count * m]) if count else fallback
-            return StageValue(tag // STAGES, tag % STAGES, *last), True
-        return get
+        if m == 1:
+            column = [_new_tuple(StageValue, (step, stage, v))
+                      for (step, stage), v in zip(heads, floats[first:count], strict=False)]
+        elif m == 2:
+            column = [_new_tuple(StageValue, (step, stage, p, q)) for (step, stage), p, q in
+                      zip(heads, floats[2 * first:2 * count:2],
+                          floats[2 * first + 1:2 * count:2], strict=False)]
+        else:
+            column = [StageValue(step, stage, *floats[e * m:e * m + m])
+                      for e, (step, stage) in enumerate(heads[:max(0, count - first)],
+                                                        start=first)]
+        if count >= len(self._tags):
+            return column, None
+        last = (tuple(floats[(count - 1) * m:count * m]) if count
+                else self._held.get(j) or self._first_value(j))
+        column += [StageValue(step, stage, *last) for step, stage in
+                   self._heads[max(first, count):]]
+        return column, max(first, count)
 
     def _finish_window(self) -> list[WindowMessage]:
         """The window is final: its samples go to the log (batches cut as the lockstep
@@ -511,7 +547,8 @@ class WindowNode:
             del self._finals[k]
         self._served_before = self._own
         upcoming = self._next
-        self._begin(w.index + 1, m, held)
+        before = dict(self._held) if w.index >= 1 else None    # window 0's held: a guess
+        self._begin(w.index + 1, m, held, before)
         if self.finished:
             return [final]                 # the last window: say it is final
         for j, box in upcoming.items():
@@ -559,6 +596,7 @@ class WindowNode:
             "window": self.window.index, "size": self.size,
             "integrator": self.integrator.snapshot(),
             "held": {j: list(v) for j, v in self._held.items() if v is not None},
+            "before": {j: list(v) for j, v in self._before.items()},
             "previous_fixed": self._previous_fixed,
             "finals": [[k, msg.fixed, msg.values.hex()] for k, msg in self._finals.items()],
             "log": {k: list(c) for k, c in self.log.columns.items()},
@@ -587,7 +625,8 @@ class WindowNode:
         self._batches, self._snapshots, self.stuck = [], [], False
         self._begin(snap["window"], snap["previous_fixed"],
                     {j: tuple(snap["held"][j]) if j in snap["held"] else None
-                     for j in self.neighbours})
+                     for j in self.neighbours},
+                    {j: tuple(v) for j, v in snap["before"].items()})
 
 
 def _floats(raw: bytes) -> tuple[float, ...]:
