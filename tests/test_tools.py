@@ -198,3 +198,52 @@ def test_bench_judges_n64_against_the_faster_of_its_two_ring_floors():
     got = {t["name"]: t for t in bench.targets(results)}
     ring64 = next(t for name, t in got.items() if "N = 64 (ring: " in name)
     assert (ring64["measured"], ring64["met"]) == (0.575, True)     # 1.15e4 / 2e4
+
+
+def test_latency_targets_and_table_come_from_the_back_to_back_pairs():
+    """tools/bench.py's latency verdicts: the speed-up is the median over rounds of the
+    lockstep's ms per step over the window's in the same round; messages and iterations
+    per window are reported for every W."""
+    bench, latency = _tool("bench"), _tool("latency")
+    relay = []
+    for k, (lock_1ms, win_1ms) in enumerate([(8.0, 1.0), (9.0, 3.0), (10.0, 1.25)]):
+        for delay, lock, win in ((1.0, lock_1ms, win_1ms), (0.0, 3.0, 1.5)):
+            relay.append({"delay_ms": delay, "window": None, "round": k, "ms_per_step": lock,
+                          "messages_per_step": 4.001, "iterations_per_window": None,
+                          "exact": True})
+            for w in latency.WINDOWS:
+                relay.append({"delay_ms": delay, "window": w, "round": k, "exact": True,
+                              "ms_per_step": win if w == latency.DEFAULT_WINDOW else 2 * win,
+                              "messages_per_step": 20 / w, "iterations_per_window": 20.0,
+                              "iterations_max": 25})
+    one = [{"window": None, "round": 0, "ms_per_step": 0.6, "exact": True,
+            "messages_per_step": 4.001, "iterations_per_window": None},
+           {"window": latency.DEFAULT_WINDOW, "round": 0, "ms_per_step": 1.2, "exact": True,
+            "messages_per_step": 0.4, "iterations_per_window": 20.0, "iterations_max": 25}]
+    lat = {"relay": relay, "one_launcher": one}
+    assert latency.speedups([r for r in relay if r["delay_ms"] == 1.0], 50) == [8.0, 3.0, 8.0]
+    results = {"floor": {"4": [{"agent_stages_per_s": 1e4}]}, "lockstep": [], "levers": [],
+               "mathematics": {"traced_us": [8.0], "generated_us": [9.0], "closures_us": [30.0]},
+               "latency": lat}
+    got = {t["name"]: t for t in bench.targets(results)}
+    at_1ms = next(t for n, t in got.items() if "relay at 1 ms" in n)
+    assert (at_1ms["measured"], at_1ms["met"]) == (8.0, True)
+    alone = next(t for n, t in got.items() if "one launcher" in n)
+    assert (alone["measured"], alone["met"]) == (0.5, False)      # slower on one machine
+    messages = {n: t["measured"] for n, t in got.items() if n.startswith("messages per")}
+    assert sorted(messages.values()) == [0.1, 0.4, 2.0]
+    table = "\n".join(latency.table(lat))
+    assert "| 1 ms (relay) | window, W = 50 | 1.25 | 7.2x | 0.400 | 20.0 (25) | True |" in table
+
+
+@pytest.mark.process
+def test_a_window_run_through_the_delay_relay_is_the_reference_bit_for_bit(tmp_path):
+    """tools/latency.py's split run, for real: two launchers joined through the delay
+    relay (0.25 ms one-way), the window exchange, the reference's final states."""
+    latency = _tool("latency")
+    from agentd.core.reference import simulate
+    from agentd.formats.topology import load, with_overrides
+    reference = simulate(with_overrides(load(latency.CASE1), t_end=1.0)).final_state
+    run = latency.split_launch(tmp_path, 0.25, 10, 1.0, reference)
+    assert run["exact"] and run["window"] == 10
+    assert 0 < run["messages_per_step"] < 4 and run["iterations_per_window"] >= 2

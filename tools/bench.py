@@ -27,6 +27,7 @@ from collections.abc import Callable
 from pathlib import Path
 
 import cold_cache  # tools/cold_cache.py, beside this file
+import latency  # tools/latency.py, beside this file
 
 from agentd.core import reference, vectorised
 from agentd.core.generate import random_strongly_connected, ring_with_chords
@@ -509,6 +510,9 @@ def main() -> None:
         section("secure mode: TLS and access control vs plain (paper case 1)")
         results["secure"] = secure_mode(tmp, reps, "5" if a.quick else "15")
 
+        section("exact runs across a slow link: lockstep vs window exchange (paper case 1)")
+        results["latency"] = latency.measure(a.quick, log=log)
+
         if not a.quick:
             section("paper cases end to end, recorded")
             results["paper"] = []
@@ -601,6 +605,27 @@ def targets(r: dict) -> list[dict]:
     if best and cpu[LEVERS[0][0]]:
         add("floor CPU per agent-stage: agentd's configuration / the best lever measured "
             "(agentd uses the best: within 5 %)", cpu[LEVERS[0][0]] / best, 1.05, True)
+    lat = r.get("latency")
+    if lat:
+        w = latency.DEFAULT_WINDOW
+        add(f"window exchange (W = {w}) speed-up over the lockstep through the relay at 1 ms "
+            "one-way, median of back-to-back pairs", _median(latency.speedups(
+                [x for x in lat["relay"] if x["delay_ms"] == 1.0], w)), 5.0, False)
+        add(f"window exchange (W = {w}) speed-up over the lockstep through the relay at 0 ms "
+            "(no slower), median of pairs", _median(latency.speedups(
+                [x for x in lat["relay"] if x["delay_ms"] == 0.0], w)), 1.0, False)
+        add(f"window exchange (W = {w}) speed-up over the lockstep on one launcher (one "
+            "machine, no relay; no slower), median of pairs",
+            _median(latency.speedups(lat["one_launcher"], w)), 1.0, False)
+        for size in latency.WINDOWS:
+            mine = [x for x in lat["relay"] if x["window"] == size]
+            add(f"messages per agent-step, window W = {size} (the lockstep: 4 + 1/steps)",
+                _median([x["messages_per_step"] for x in mine]), 4.0, True)
+            add(f"iterations per window, W = {size} (finite convergence: at most 4 W + 1 "
+                "and the detection's hops)",
+                _median([x["iterations_per_window"] for x in mine]), 4 * size + 1 + 4, True)
+        add("window exchange runs bit-identical to the reference (1: all)",
+            float(all(x["exact"] for x in lat["relay"] + lat["one_launcher"])), 1.0, False)
     m = r["mathematics"]
     fast = m.get("traced_us", m["generated_us"])     # JSON of runs before the tracing
     add("mathematics per agent-stage (law + plant + RK4 stage) [us]", _median(fast), 9.0,
@@ -839,6 +864,13 @@ def write_markdown(r: dict, path: Path) -> None:
               f"{fmt(stats(m['closures_us']))} |"]
     if "cold_cache" in r:
         lines += cold_cache_table(r)
+    if "latency" in r:
+        lines += ["", "## 10. Exact runs across a slow link: lockstep vs window exchange "
+                  "(paper case 1, 1000 steps)", "",
+                  "Two launchers (agents 1, 2 and 3, 4) joined hub to hub through "
+                  "tools/delay_relay.py on loopback, then one launcher alone. ms per step: "
+                  "the slowest agent's run; speed-up: the lockstep's ms per step over this "
+                  "row's (medians).", "", *latency.table(r["latency"])]
     lines += ["", "## Targets (issue #12), this run", "",
               "| target | measured | wanted | met |", "|---|---|---|---|"]
     for t in r["targets"]:

@@ -110,7 +110,8 @@ agents = ["3", "4"]
 def one_launch(tmp: Path, window: int | None, t_end: float, reference: dict) -> dict:
     out = tmp / "one.json"
     proc = subprocess.run([sys.executable, "-m", "agentd", "launch", str(CASE1), "--quiet",
-                           "--json", str(out), "--force", "--t-end", str(t_end), *exchange_args(window)],
+                           "--json", str(out), "--force", "--t-end", str(t_end),
+                           *exchange_args(window)],
                           capture_output=True, text=True, timeout=1800)
     if proc.returncode not in (0, 1):
         raise RuntimeError(f"one-launcher run (window {window}) failed: {proc.stderr[-2000:]}")
