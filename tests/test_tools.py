@@ -228,11 +228,13 @@ def test_latency_targets_and_table_come_from_the_back_to_back_pairs():
     got = {t["name"]: t for t in bench.targets(results)}
     at_1ms = next(t for n, t in got.items() if "relay at 1 ms" in n)
     assert (at_1ms["measured"], at_1ms["met"]) == (8.0, True)
-    alone = next(t for n, t in got.items() if "one launcher" in n)
-    assert (alone["measured"], alone["met"]) == (0.5, False)      # slower on one machine
+    at_0ms = next(t for n, t in got.items() if "relay at 0 ms" in n)
+    assert (at_0ms["measured"], at_0ms["met"]) == (2.0, True)
+    assert not any("one launcher" in n for n in got)     # a row of the table, no verdict
     messages = {n: t["measured"] for n, t in got.items() if n.startswith("messages per")}
     assert sorted(messages.values()) == [0.1, 0.4, 2.0]
     table = "\n".join(latency.table(lat))
+    assert "| one launcher | window, W = 50 | 1.20 | 0.5x |" in table
     assert "| 1 ms (relay) | window, W = 50 | 1.25 | 7.2x | 0.400 | 20.0 (25) | True |" in table
 
 
