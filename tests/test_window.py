@@ -123,6 +123,11 @@ def test_a_second_publisher_with_other_values_is_a_conflict_and_junk_is_counted(
     assert node.deliver(j, first._replace(window=5)) == "window too far ahead"
     assert node.deliver(j, first._replace(iteration=10**6)) == "iteration too far ahead"
     assert node.dropped == 7
+    # A message dropped as too far ahead is no sign of a gap: it triggers no fetch.
+    node.poll()
+    assert node.missing() == (j, 0, 2) and not node.waits_after_gap(j)
+    assert node.deliver(j, first._replace(iteration=3)) is None   # iteration 2 was lost
+    assert node.waits_after_gap(j)
 
 
 def test_a_final_message_lets_a_node_that_lost_everything_finish_the_window():

@@ -122,6 +122,10 @@ class WindowNode:
         self._mask = EXCHANGES[settings.coupling]
         self._final_tag = final_tag(self.n_steps)
         self.checkpoint_every = checkpoint_every
+        # An honest in-neighbour is at most one iteration ahead per hop back to this node
+        # (its iterations wait for this node's, transitively): a message further ahead is
+        # dropped, and asked for again when it is needed (a restarted node replays).
+        self._lead = len(self.agents) + 1
         # Windows between checkpoints (a restarted node replays at most that many, and
         # asks its neighbours for their final values of them).
         self._kept_finals = KEPT_FINALS + (-(-checkpoint_every // window)
@@ -169,6 +173,7 @@ class WindowNode:
         self._inbox: dict[str, dict[int, WindowMessage]] = {j: {} for j in self.neighbours}
         self._next: dict[str, dict[int, WindowMessage]] = {j: {} for j in self.neighbours}
         self._final_in: dict[str, WindowMessage] = {}
+        self._seen: dict[str, int] = {}      # per neighbour, its latest iteration seen
         self._firsts = [_NOTHING] * len(self.agents)
         self._lasts = [_NOTHING] * len(self.agents)
         self._computed: Computed | None = None
@@ -230,8 +235,10 @@ class WindowNode:
                         else self._drop("duplicate"))
             self._final_in[sender] = msg
             return None
-        if msg.iteration > self.n + MAX_ITERATIONS:
+        if msg.iteration > self.n + self._lead:
             return self._drop("iteration too far ahead")
+        if msg.iteration > self._seen.get(sender, 0):
+            self._seen[sender] = msg.iteration   # later than awaited: a gap (recovery)
         reason = self._keep(self._inbox[sender], sender, msg)
         if reason is None:
             self._merge(msg)
@@ -342,7 +349,7 @@ class WindowNode:
         want = self.missing()
         if want is None or want[0] != sender or want[2] == FINAL:
             return False
-        return (any(n > want[2] for n in self._inbox[sender]) or bool(self._next[sender])
+        return (self._seen.get(sender, 0) > want[2] or bool(self._next[sender])
                 or sender in self._final_in)
 
     # -- iterating -------------------------------------------------------------------------
