@@ -172,6 +172,18 @@ def test_bad_exchange_settings_are_named(run, problem):
     assert any(problem in line for line in err.value.problems), err.value.problems
 
 
+def test_check_prints_the_exchange_and_the_cli_sets_it():
+    from conftest import in_process
+    done = in_process("check", FIRST, "--exchange", "window", "--window", "40")
+    assert done.returncode == 0
+    assert "execution lockstep, coupling exact, exchange window (40 steps per window)" \
+        in done.stdout
+    done = in_process("check", SECOND, "--coupling", "hold")
+    assert "coupling hold, exchange lockstep (a message per exchange point)" in done.stdout
+    done = in_process("check", FIRST, "--window", "40")
+    assert done.returncode == 2 and 'only with exchange = "window"' in done.stderr
+
+
 def test_window_settings_are_deployment_not_problem():
     topo = windowed(FIRST, 25)
     assert topo.deployment.exchange == "window" and topo.deployment.window == 25

@@ -696,8 +696,11 @@ def with_overrides(topo: Topology, limits: Limits = DEFAULT_LIMITS, **changes: A
     deployed = {k: v for k, v in changes.items() if k in DEPLOYMENT_FIELDS}
     problem = {k: v for k, v in changes.items() if k not in DEPLOYMENT_FIELDS}
     deployment = replace(topo.deployment, **deployed)
+    if "window" in changes and deployment.exchange != "window":
+        c.fail("command line", "--window", 'only with exchange = "window" (--exchange window '
+               "or [run])")
     settings = _check_grid(c, replace(topo.settings, **problem), deployment, "command line")
-    if settings is None:
+    if settings is None or c.problems:
         raise TopologyError(c.problems)
     data = tomllib.loads(topo.effective) if topo.effective else {}
     data.setdefault("run", {}).update(changes)

@@ -610,7 +610,12 @@ def cmd_check(args: argparse.Namespace) -> int:
     from agentd.core.summary import predicted_formula
     laws = sorted({f"{a.law_name.name} on {a.plant_name.name}" for a in topo.agents})
     print(f"laws: {', '.join(laws)}; outputs ({', '.join(topo.outputs)})")
-    if topo.network is not None:
+    d = topo.deployment
+    if topo.network is None:
+        print(f"execution {s.execution}, coupling {s.coupling}, exchange {d.exchange}"
+              + (f" ({d.window} steps per window)" if d.exchange == "window"
+                 else " (a message per exchange point)"))
+    else:
         link = topo.network.default
         print(f"realtime: period {topo.settings.period:g} s; links: delay {link.delay:g} s, "
               f"jitter {link.jitter:g} s ({link.jitter_kind}), loss {link.loss:g} "
