@@ -121,6 +121,11 @@ def test_a_second_publisher_with_other_values_is_a_conflict_and_junk_is_counted(
     assert node.deliver(j, first._replace(values=b"\0" * 7)) == "bad window message"
     assert node.deliver(j, first._replace(firsts=(1,))) == "bad window message"
     assert node.deliver(j, first._replace(window=5)) == "window too far ahead"
+    # no window after the last: a message for one cannot end the last window
+    last = build_window_node(windowed(FIRST, topo.settings.n_steps), "2")
+    assert last.n_windows == 1
+    assert last.deliver(j, first._replace(window=1, fixed=1)) == "window too far ahead"
+    assert last.fixed_at is None
     assert node.deliver(j, first._replace(iteration=10**6)) == "iteration too far ahead"
     assert node.dropped == 7
     # A message dropped as too far ahead is no sign of a gap: it triggers no fetch.

@@ -93,3 +93,59 @@ def test_a_windowed_run_survives_lost_messages_kills_and_a_stop_bit_identical(
     assert any(data["agents"][a]["resumed_from"] for a in ("1", "2", "3")), log
     assert_bit_identical(topo, data, tmp_path / "r.rrd")
     assert not list((tmp_path / "run").glob("agent-*/ckpt-*")), "checkpoints left"
+
+
+def test_a_flood_on_an_agents_key_is_counted_and_the_window_run_stays_exact(tmp_path):
+    """Thousands of messages on agent 1's stage key from a separate session during a
+    windowed run: garbage, and well-formed window messages no honest agent 1 sends (for
+    the window after the last, for iterations far ahead). Each is
+    dropped and counted; none ends a window early: every agent's state is the
+    reference's bit for bit."""
+    import os
+    import threading
+    import time
+
+    import msgpack
+
+    from agentd.core.window import WindowMessage
+    from agentd.formats import wire
+    from agentd.runtime.launcher import free_loopback_endpoint
+    from agentd.runtime.zenoh_config import NetworkOptions, open_session
+
+    from conftest import launch_alongside, wait_until_alive
+    t_end, window = 2.0, 20
+    topo = with_overrides(load(FIRST), t_end=t_end, exchange="window", window=window)
+    n_windows = topo.settings.n_steps // window
+    run_id, endpoint, stop = f"win-flood-{os.getpid()}", free_loopback_endpoint(), \
+        threading.Event()
+    sent = {"n": 0}
+    zeros = (0,) * len(topo.agents)
+    values = b"\0" * 8 * (4 * window + 1)
+    forged = [msgpack.packb({"ver": 7, "id": "1"})] + [
+        wire.encode_window("1", WindowMessage(w, k, 1, values, zeros, zeros))
+        for w, k in ((n_windows, 1), (0, 10**6), (1, 10**6))]
+
+    def flood() -> None:
+        session = open_session(NetworkOptions(connect=(endpoint,)))
+        pub = session.declare_publisher(wire.stage_key(run_id, "1"))
+        try:
+            wait_until_alive(session, wire.alive_key(run_id, "4"), stop)
+            deadline = time.monotonic() + 60
+            while not stop.is_set() and sent["n"] < 40_000 and time.monotonic() < deadline:
+                pub.put(forged[sent["n"] % len(forged)])
+                sent["n"] += 1
+        finally:
+            pub.undeclare()
+            session.close()
+
+    result, data = launch_alongside(flood, stop, tmp_path, str(t_end), run_id, endpoint,
+                                    "--exchange", "window", "--window", str(window))
+    assert sent["n"] >= 1_000, sent
+    assert result.returncode == ExitCode.NOT_REACHED, result.stderr
+    assert "Traceback" not in result.stderr
+    reference = simulate(topo)
+    for a in topo.agents:
+        assert data["agents"][a.id]["state"] == reference.final_state[a.id], a.id
+    reasons = data["agents"]["4"]["drop_reasons"]     # agent 4 listens to agent 1
+    assert reasons["bad length"] > 0 and reasons["window too far ahead"] > 0
+    assert reasons["iteration too far ahead"] > 0 and reasons["conflicting value"] == 0

@@ -220,8 +220,8 @@ class WindowNode:
                 self.superseded += 1      # a neighbour still iterating on a window this
                 return "superseded"       # node already found final: expected, no drop
             return self._drop("stale window")
-        if msg.window > w + 1:
-            return self._drop("window too far ahead")
+        if msg.window > w + 1 or msg.window >= self.n_windows:
+            return self._drop("window too far ahead")   # (no window after the last)
         if msg.window == w + 1:
             if msg.iteration == 1 and msg.fixed > 0 and self.fixed_at is None:
                 self.fixed_at = msg.fixed     # the sender found this window final
