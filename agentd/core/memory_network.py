@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import random
 from dataclasses import dataclass
+from typing import Any
 
 from agentd.core.node import AgentNode, StageValue
 from agentd.core.recovery import Recovery, Request, answer
@@ -41,8 +42,12 @@ class Traffic:
     recovered: int = 0
 
 
-class MemoryNetwork:
-    def __init__(self, nodes: dict[str, AgentNode], faults: Faults | None = None) -> None:
+class Links:
+    """Who hears whom, and each message's faults: a message sent is delivered at once
+    without faults, else lost, duplicated or held back for rounds. The nodes' networks
+    (this one and agentd.core.window_network) say what delivering means."""
+
+    def __init__(self, nodes: dict, faults: Faults | None) -> None:
         self.nodes = nodes
         self.faults = faults
         self.rng = random.Random(faults.seed if faults else 0)
@@ -50,18 +55,16 @@ class MemoryNetwork:
         for i, node in nodes.items():
             for j in node.neighbours:
                 self.listeners[j].append(i)
-        self.recovery = {i: Recovery(node) for i, node in nodes.items()}
-        self.in_flight: list[tuple[int, str, str, StageValue]] = []   # (due round, from, to)
+        self.in_flight: list[tuple[int, str, str, Any]] = []   # (due round, from, to, msg)
         self.round = 0
         self.traffic = Traffic()
 
-    def _send(self, sender: str, value: StageValue) -> None:
+    def _send(self, sender: str, msg: Any) -> None:
         f = self.faults
         for receiver in self.listeners[sender]:
             self.traffic.sent += 1
             if f is None:
-                self.nodes[receiver].deliver(sender, value)
-                self.traffic.delivered += 1
+                self._deliver_at_once(sender, receiver, msg)
                 continue
             if self.rng.random() < f.lose:
                 self.traffic.lost += 1
@@ -70,7 +73,7 @@ class MemoryNetwork:
             for _ in range(copies):
                 due = self.round + (self.rng.randint(1, f.max_delay)
                                     if self.rng.random() < f.delay else 0)
-                self.in_flight.append((due, sender, receiver, value))
+                self.in_flight.append((due, sender, receiver, msg))
 
     def _deliver_due(self) -> bool:
         if not self.in_flight:
@@ -79,9 +82,26 @@ class MemoryNetwork:
             self.rng.shuffle(self.in_flight)
         due = [m for m in self.in_flight if m[0] <= self.round]
         self.in_flight = [m for m in self.in_flight if m[0] > self.round]
-        for _, sender, receiver, value in due:
-            self._deliver(sender, receiver, value)
+        for _, sender, receiver, msg in due:
+            self._deliver(sender, receiver, msg)
         return bool(due)
+
+    def _deliver_at_once(self, sender: str, receiver: str, msg: Any) -> None:
+        self._deliver(sender, receiver, msg)
+
+    def _deliver(self, sender: str, receiver: str, msg: Any) -> None:
+        raise NotImplementedError
+
+
+class MemoryNetwork(Links):
+    def __init__(self, nodes: dict[str, AgentNode], faults: Faults | None = None) -> None:
+        super().__init__(nodes, faults)
+        self.recovery = {i: Recovery(node) for i, node in nodes.items()}
+
+    def _deliver_at_once(self, sender: str, receiver: str, value: StageValue) -> None:
+        # Nothing is lost without faults: no gap to look for (the reference solver's path).
+        self.nodes[receiver].deliver(sender, value)
+        self.traffic.delivered += 1
 
     def _deliver(self, sender: str, receiver: str, value: StageValue) -> None:
         self.nodes[receiver].deliver(sender, value)

@@ -224,9 +224,7 @@ class AgentNode:
     def failed_batch(self, reason: str) -> TelemetryBatch:
         """The samples since the last batch, cut as the agent's last batch with the reason
         it failed, so the recording goes up to the failure and marks it."""
-        batch = self.log.cut(self.id, self._batch_first, False, self.dropped)
-        batch.failure = reason
-        return batch
+        return self.log.cut(self.id, self._batch_first, False, self.dropped, reason)
 
     def take_batches(self) -> list[TelemetryBatch]:
         batches, self._batches = self._batches, []

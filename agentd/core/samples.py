@@ -75,10 +75,12 @@ class SampleLog:
         for name in self.keys:
             self.columns[name].extend(batch.columns[name])
 
-    def cut(self, agent: str, first: int, final: bool, dropped: int) -> TelemetryBatch:
-        """The samples so far as one batch; the log is empty afterwards."""
+    def cut(self, agent: str, first: int, final: bool, dropped: int,
+            failure: str | None = None) -> TelemetryBatch:
+        """The samples so far as one batch; the log is empty afterwards. With `failure`:
+        the agent's last batch, up to the failure, marked with why it failed."""
         batch = TelemetryBatch(agent, first, len(self), final, dropped,
-                               {k: array("d", v) for k, v in self.columns.items()})
+                               {k: array("d", v) for k, v in self.columns.items()}, failure)
         for col in self.columns.values():
             del col[:]
         return batch

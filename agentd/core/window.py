@@ -580,9 +580,7 @@ class WindowNode:
         return self._finals.get(window)
 
     def failed_batch(self, reason: str) -> TelemetryBatch:
-        batch = self.log.cut(self.id, self._batch_first, False, self.dropped)
-        batch.failure = reason
-        return batch
+        return self.log.cut(self.id, self._batch_first, False, self.dropped, reason)
 
     def take_batches(self) -> list[TelemetryBatch]:
         batches, self._batches = self._batches, []

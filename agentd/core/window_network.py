@@ -11,48 +11,22 @@ immediate.
 
 from __future__ import annotations
 
-import random
 from collections.abc import Callable
 
-from agentd.core.memory_network import Deadlock, Faults, Traffic
+from agentd.core.memory_network import Deadlock, Faults, Links
 from agentd.core.window import WindowMessage, WindowNode
 
 
-class WindowNetwork:
+class WindowNetwork(Links):
     def __init__(self, nodes: dict[str, WindowNode], faults: Faults | None = None, *,
                  crash: Callable[[str, WindowNode], bool] | None = None,
                  rebuild: Callable[[str], WindowNode] | None = None) -> None:
         """`crash(i, node)`: True to crash node i now (after a poll); it is rebuilt by
         `rebuild(i)` and restored from the newest snapshot it handed out."""
-        self.nodes = nodes
-        self.faults = faults
-        self.rng = random.Random(faults.seed if faults else 0)
-        self.listeners: dict[str, list[str]] = {i: [] for i in nodes}
-        for i, node in nodes.items():
-            for j in node.neighbours:
-                self.listeners[j].append(i)
-        self.in_flight: list[tuple[int, str, str, WindowMessage]] = []
-        self.round = 0
-        self.traffic = Traffic()
+        super().__init__(nodes, faults)
         self.crash, self.rebuild = crash, rebuild
         self.checkpoints: dict[str, dict] = {}
         self.crashes = 0
-
-    def _send(self, sender: str, msg: WindowMessage) -> None:
-        f = self.faults
-        for receiver in self.listeners[sender]:
-            self.traffic.sent += 1
-            if f is None:
-                self._deliver(sender, receiver, msg)
-                continue
-            if self.rng.random() < f.lose:
-                self.traffic.lost += 1
-                continue
-            copies = 2 if self.rng.random() < f.duplicate else 1
-            for _ in range(copies):
-                due = self.round + (self.rng.randint(1, f.max_delay)
-                                    if self.rng.random() < f.delay else 0)
-                self.in_flight.append((due, sender, receiver, msg))
 
     def _deliver(self, sender: str, receiver: str, msg: WindowMessage) -> None:
         node = self.nodes[receiver]
@@ -76,17 +50,6 @@ class WindowNetwork:
         new = node.deliver(sender, answer) is None
         self.traffic.recovered += new
         return new
-
-    def _deliver_due(self) -> bool:
-        if not self.in_flight:
-            return False
-        if self.faults and self.faults.reorder:
-            self.rng.shuffle(self.in_flight)
-        due = [m for m in self.in_flight if m[0] <= self.round]
-        self.in_flight = [m for m in self.in_flight if m[0] > self.round]
-        for _, sender, receiver, msg in due:
-            self._deliver(sender, receiver, msg)
-        return bool(due)
 
     def _crash(self, i: str) -> None:
         node = self.rebuild(i)
