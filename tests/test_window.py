@@ -18,7 +18,7 @@ from agentd.core.window import FINAL, WindowMessage, build_window_node, windows_
 from agentd.core.window_network import WindowNetwork
 from agentd.formats.topology import TopologyError, load, parse, with_overrides
 
-from conftest import FIRST, SECOND
+from conftest import FIRST, ROOT, SECOND
 
 
 def windowed(path, window=10, t_end=0.6, **changes):
@@ -68,6 +68,23 @@ def test_windows_survive_lost_reordered_delayed_and_duplicated_messages(path, co
     faults = Faults(reorder=True, delay=0.3, max_delay=4, duplicate=0.2, lose=0.2, seed=7)
     net, traj = run_windows(topo, faults)
     assert net.traffic.lost > 5 and net.traffic.recovered > 0
+    assert_bit_identical(traj, simulate(topo))
+
+
+@pytest.mark.parametrize("dim", [2, 3])
+def test_vector_outputs_give_the_lockstep_floats_with_faults(tmp_path, dim):
+    """The rendezvous in the plane (two outputs an agent) and in space (three: the general
+    unpacking of a neighbour's values), six agents, with lost and reordered messages."""
+    text = (ROOT / "topologies" / "rendezvous-2d.toml").read_text()
+    if dim == 3:
+        text = text.replace("dim = 2", "dim = 3").replace("x0 = [", "x0 = [0.5, ")
+    path = tmp_path / f"rendezvous-{dim}d.toml"
+    path.write_text(text)
+    topo = windowed(path, 7, t_end=1.0)
+    assert {len(a.plant.outputs) for a in topo.agents} == {dim}
+    faults = Faults(reorder=True, delay=0.2, duplicate=0.1, lose=0.1, seed=3)
+    net, traj = run_windows(topo, faults)
+    assert net.traffic.lost > 5
     assert_bit_identical(traj, simulate(topo))
 
 
