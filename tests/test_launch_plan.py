@@ -130,6 +130,20 @@ def test_a_run_at_consensus_is_reached_and_one_short_of_it_not_reached(short):
         assert out.warnings == []
 
 
+def test_a_window_run_reports_its_iterations_messages_and_integrations(short):
+    topo, traj = short[1.0]
+    results = agent_results(traj, topo.graph.ids)
+    for k, r in enumerate(results.values()):       # 400 steps each, 8 windows of 50
+        r.update(steps=400, window={"size": 50, "windows": 8, "iterations_mean": 10.0 + k,
+                                    "iterations_max": 14 + k, "messages": 100 + 20 * k,
+                                    "computed_steps": 3600})
+    out = report(topo, facts(topo, results=results))
+    assert ("window exchange, W = 50 steps: 11.5 iterations per window (max 17), 0.33 "
+            "messages per agent-step, each step integrated 9.0 times") in out.table
+    lockstep = report(topo, facts(topo, results=agent_results(traj, topo.graph.ids)))
+    assert not any("window exchange" in line for line in lockstep.table)
+
+
 def test_a_failed_child_fails_the_run_naming_it_and_its_non_finite_state_first(short):
     topo, traj = short[1.0]
     results = agent_results(traj, ["1", "2", "3"])              # agent 4 never reported

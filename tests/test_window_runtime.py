@@ -50,6 +50,7 @@ def test_a_windowed_launch_records_the_reference_bit_for_bit(path, coupling, tmp
     result, data = launch(path, tmp_path, "--t-end", str(t_end), "--coupling", coupling,
                           "--exchange", "window", "--window", str(window), "--record", rec)
     assert result.returncode == ExitCode.NOT_REACHED, result.stderr
+    assert (data["run"]["exchange"], data["run"]["window"]) == ("window", window)
     n = topo.settings.n_steps
     for a in topo.agents:
         agent = data["agents"][a.id]

@@ -121,6 +121,21 @@ def format_links(links: dict[str, dict], period: float) -> str:
     return "\n".join(rows)
 
 
+def format_window(agents: dict[str, dict]) -> str:
+    """A window-exchange run's cost over its agents (each agent's "window" result): the
+    iterations per window, the messages an agent sent per step, how often it integrated
+    each step (the lockstep: 4 messages, once, under exact coupling)."""
+    windows = [r["window"] for r in agents.values()]
+    steps = sum(r["steps"] for r in agents.values()) or 1
+    mean = sum(w["iterations_mean"] * w["windows"] for w in windows) / max(
+        1, sum(w["windows"] for w in windows))
+    return (f"window exchange, W = {windows[0]['size']} steps: {mean:.1f} iterations per "
+            f"window (max {max(w['iterations_max'] for w in windows)}), "
+            f"{sum(w['messages'] for w in windows) / steps:.2f} messages per agent-step, "
+            f"each step integrated {sum(w['computed_steps'] for w in windows) / steps:.1f} "
+            "times")
+
+
 def format_deadlines(agents: dict[str, dict]) -> str:
     """A realtime run's agents: how late they woke, how long a tick took, ticks missed."""
     rows = [f"{'agent':>6} {'late p50 ms':>12} {'late p99 ms':>12} {'late max ms':>12} "

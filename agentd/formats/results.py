@@ -35,6 +35,8 @@ def document(command: str, topo: Topology, status: str, *, reasons: list[str] | 
                 "t_end": s.t_end, "steps": s.n_steps, "coupling": s.coupling,
                 "execution": s.execution,
                 **({"period": s.period} if s.execution == "realtime" else {}),
+                **({"exchange": "window", "window": topo.deployment.window}
+                   if topo.deployment.exchange == "window" else {}),
                 "agents": list(topo.graph.ids), "outputs": list(topo.outputs),
                 "laws": plugins_used(topo, "law"), "plants": plugins_used(topo, "plant")},
         "omega": [float(w) for w in omega(topo.graph)],

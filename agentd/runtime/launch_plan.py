@@ -19,7 +19,13 @@ from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 
 from agentd.core.spec import Topology
-from agentd.core.summary import format_deadlines, format_links, format_table, summarize
+from agentd.core.summary import (
+    format_deadlines,
+    format_links,
+    format_table,
+    format_window,
+    summarize,
+)
 from agentd.formats import results as results_doc
 from agentd.runtime.exit_codes import ExitCode
 from agentd.runtime.placement import MESH_LIMIT, sparse_links
@@ -187,6 +193,9 @@ def report(topo: Topology, facts: RunFacts) -> Report:
         table += [f"  agent {i}: final state {results[i]['state'][:2]}" for i in local]
     table.append(f"wall time {facts.wall_s:.2f} s for {len(local)} agent processes, run id "
                  f"{facts.run_id}")
+    windowed = {i: results[i] for i in local if "window" in results[i]}
+    if windowed:
+        table.append(format_window(windowed))
     realtime = None
     if topo.settings.execution == "realtime":
         deadlines = {i: {k: v for k, v in results[i]["realtime"].items() if k != "links"}
