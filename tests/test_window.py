@@ -152,6 +152,38 @@ def test_a_second_publisher_with_other_values_is_a_conflict_and_junk_is_counted(
     assert node.waits_after_gap(j)
 
 
+def test_a_node_holds_a_few_iterations_whole_and_recognises_older_ones_by_digest():
+    """Forty iterations of one window: the node holds its neighbour's last two whole (and
+    at most N + 2 of the next window), knows the older ones by digest: a replay is a
+    duplicate, other values for one a conflict; a too-far iteration of the next window is
+    dropped."""
+    topo = windowed(FIRST, 5)
+    node = build_window_node(topo, "2")
+    (j,) = node.neighbours
+    zeros = (0,) * len(topo.agents)
+
+    def message(window, iteration, fill=b"\0"):
+        return WindowMessage(window, iteration, 0, fill * 8 * 21, zeros, zeros)
+
+    node.poll()
+    for k in range(1, 40):
+        assert node.deliver(j, message(0, k)) is None
+        node.poll()
+    assert node.n == 40 and node.held_messages == 1          # iteration 39, the input of 40
+    assert node.deliver(j, message(0, 40)) is None
+    assert node.held_messages == 2
+    assert node.deliver(j, message(0, 3)) == "duplicate"
+    assert node.conflict is None
+    assert node.deliver(j, message(0, 3, b"\1")) == "conflicting value"
+    assert node.conflict == (j, 0, 3)
+    n = len(topo.agents)
+    for k in range(1, n + 2):                        # an honest lead: N + 1 iterations
+        assert node.deliver(j, message(1, k)) is None
+    assert node.deliver(j, message(1, n + 2)) == "iteration too far ahead"
+    assert node.held_messages == 2 + n + 1
+    assert node.drop_reasons["stale iteration"] == 0 and node.dropped == 3
+
+
 def test_a_final_message_lets_a_node_that_lost_everything_finish_the_window():
     """A node whose neighbours all moved on takes their final values and needs one
     iteration (what a restarted node does)."""

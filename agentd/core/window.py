@@ -37,6 +37,7 @@ from __future__ import annotations
 
 from array import array
 from collections.abc import Sequence
+from hashlib import blake2b
 from typing import NamedTuple
 
 from agentd.core.closed_loop import NonFiniteState, build_integrator
@@ -51,11 +52,12 @@ _new_tuple = tuple.__new__      # tuple.__new__(StageValue, (...)): StageValue(.
 
 FINAL = 0                  # the iteration number of a message holding a window's final values
 DEFAULT_WINDOW = 50        # steps per window (BENCHMARKS.md, "Exact runs across a LAN")
-MAX_ITERATIONS = 1024      # iteration messages a node keeps per window (far above 4 W + 1
-                           # at the default: more means a window that does not converge)
+MAX_ITERATIONS = 1024      # own iteration messages a node serves per window (far above the
+                           # iterations a window takes: 29 at W = 200, 75 at W = 2000)
 KEPT_FINALS = 4            # final values of past windows served besides the checkpoints'
 DROP_REASONS = ("stale window", "window too far ahead", "iteration too far ahead",
-                "duplicate", "unknown sender", "conflicting value", "bad window message")
+                "stale iteration", "duplicate", "unknown sender", "conflicting value",
+                "bad window message")
 SNAPSHOT_VERSION = 1
 _NOTHING = 0               # streak bound "nothing known" (iterations count from 1)
 
@@ -170,7 +172,11 @@ class WindowNode:
         self._previous_fixed = previous_fixed
         self.fixed_at: int | None = None     # m, once the window is known final
         self._own: dict[int, WindowMessage] = {}
+        # Per neighbour, its messages of iterations >= n - 1 (the next iteration's input,
+        # and one of the window's fixed point once final), and the digests of the older
+        # ones it used (to recognise a replay, and a second publisher's other values).
         self._inbox: dict[str, dict[int, WindowMessage]] = {j: {} for j in self.neighbours}
+        self._used: dict[str, dict[int, bytes]] = {j: {} for j in self.neighbours}
         self._next: dict[str, dict[int, WindowMessage]] = {j: {} for j in self.neighbours}
         self._final_in: dict[str, WindowMessage] = {}
         self._seen: dict[str, int] = {}      # per neighbour, its latest iteration seen
@@ -205,6 +211,13 @@ class WindowNode:
     def output_size(self) -> int:
         return self._m
 
+    @property
+    def held_messages(self) -> int:
+        """Neighbour messages of this window held whole: at most N + 3 per neighbour of the
+        current window (iterations n - 1 .. n + N + 1) and N + 2 of the next, whatever
+        peers send (older iterations are kept as 16-byte digests, MAX_ITERATIONS at most)."""
+        return sum(len(box) for box in (*self._inbox.values(), *self._next.values()))
+
     # -- the exchange ----------------------------------------------------------------------
     def deliver(self, sender: str, msg: WindowMessage) -> str | None:
         """Take an in-neighbour's message; returns the drop reason if it is not used."""
@@ -223,6 +236,8 @@ class WindowNode:
         if msg.window > w + 1 or msg.window >= self.n_windows:
             return self._drop("window too far ahead")   # (no window after the last)
         if msg.window == w + 1:
+            if msg.iteration > self._lead:
+                return self._drop("iteration too far ahead")
             if msg.iteration == 1 and msg.fixed > 0 and self.fixed_at is None:
                 self.fixed_at = msg.fixed     # the sender found this window final
             return self._keep(self._next[sender], sender, msg)
@@ -237,6 +252,11 @@ class WindowNode:
             return None
         if msg.iteration > self.n + self._lead:
             return self._drop("iteration too far ahead")
+        if msg.iteration < self.n - 1:
+            used = self._used[sender].get(msg.iteration)
+            if used is not None and used != _digest(msg.values):
+                return self._conflict(sender, msg)
+            return self._drop("duplicate" if used is not None else "stale iteration")
         if msg.iteration > self._seen.get(sender, 0):
             self._seen[sender] = msg.iteration   # later than awaited: a gap (recovery)
         reason = self._keep(self._inbox[sender], sender, msg)
@@ -389,6 +409,7 @@ class WindowNode:
         else:
             self._firsts[me], self._lasts[me] = n + 1, n               # an empty streak
         self.n, self._computed, self._own_final = n, done, all_final
+        self._prune()
         self._detect()
         if all_final:
             # From every neighbour's final values: this node's final values, not its
@@ -401,6 +422,17 @@ class WindowNode:
         if len(self._own) > MAX_ITERATIONS:
             del self._own[min(self._own)]
         return msg
+
+    def _prune(self) -> None:
+        """Keep the neighbours' iterations >= n - 1 whole, the older ones as digests."""
+        for j, box in self._inbox.items():
+            old = [k for k in box if k < self.n - 1]
+            if old:
+                used = self._used[j]
+                for k in old:
+                    used[k] = _digest(box.pop(k).values)
+                while len(used) > MAX_ITERATIONS:
+                    del used[min(used)]
 
     def _compute(self, inputs: list) -> Computed:
         """The window integrated with the neighbours' values `inputs`. The points before
@@ -632,6 +664,10 @@ class WindowNode:
                     {j: tuple(snap["held"][j]) if j in snap["held"] else None
                      for j in self.neighbours},
                     {j: tuple(v) for j, v in snap["before"].items()})
+
+
+def _digest(values: bytes) -> bytes:
+    return blake2b(values, digest_size=16).digest()
 
 
 def _floats(raw: bytes) -> tuple[float, ...]:
