@@ -212,6 +212,15 @@ class WindowNode:
         return self._m
 
     @property
+    def most_points(self) -> int:
+        """The most exchange points a window message may carry (a decoder's bound)."""
+        return max(len(self._tags), self.size * STAGES + 1)
+
+    @property
+    def batches_ready(self) -> bool:
+        return bool(self._batches)
+
+    @property
     def held_messages(self) -> int:
         """Neighbour messages of this window held whole: at most N + 3 per neighbour of the
         current window (iterations n - 1 .. n + N + 1) and N + 2 of the next, whatever

@@ -339,7 +339,7 @@ class Agent:
             answered = self._serve()
             self.presence.poll()                 # a departed in-neighbour aborts the run
             now = loop.time()
-            wait_s = patience.update(getattr(self.driver, "recovered_needlessly", 0), now)
+            wait_s = patience.update(self.driver.recovered_needlessly, now)
             tag = node.progress if self.windowed else node.tag
             waiting = tag == last_tag
             if not waiting:

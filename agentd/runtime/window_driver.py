@@ -40,6 +40,8 @@ class WindowDriver:
         self.failure: BaseException | None = None   # set by the control plane: stop
         self.recover_due = False         # set by the control plane: nudge at the next wake
         self.recovered = 0               # messages that came by a request and were new
+        self.recovered_needlessly = 0    # not tracked here: the nudge patience of the
+                                         # agent's watch (runtime.patience) stays at its start
         self.catching_up: set[str] = set()   # resumed: unused (a resumed node replays)
         self.caught_up_wall: float | None = None
         self.cpu = 0.0                   # CPU time of the driver thread (s)
@@ -61,8 +63,7 @@ class WindowDriver:
 
     def _decoder(self) -> Callable[[bytes, str], object]:
         node = self.node
-        agents, size = len(node.agents), node.output_size
-        most = max(len(node._tags), node.size * 4 + 1)
+        agents, size, most = len(node.agents), node.output_size, node.most_points
 
         def decode(payload: bytes, sender: str):
             return wire.decode_window(payload, sender, agents, size, most)
@@ -78,7 +79,7 @@ class WindowDriver:
                 put(encode(me, msg))
             for item in node.take_snapshots():
                 self.checkpoint(item)
-            if node._batches:
+            if node.batches_ready:
                 self.publish_batches()
             if node.finished:
                 break
